@@ -9,8 +9,17 @@ import numpy as np
 
 
 def rownorm(v: np.ndarray) -> np.ndarray:
-    """Euclidean norm of every row of a 2-D array (one pass, no temporary of its shape)."""
-    return np.sqrt(np.einsum("ij,ij->i", v, v))
+    """Euclidean norm of every row of a 2-D array: a sum over its few columns (a reduction over
+    each row of three values costs several times more in numpy)."""
+    v = np.asarray(v)
+    if v.ndim != 2 or v.shape[1] > 8:
+        return np.sqrt(np.einsum("ij,ij->i", v, v))
+    if v.shape[1] == 0:
+        return np.zeros(len(v))
+    s = v[:, 0] * v[:, 0]
+    for j in range(1, v.shape[1]):
+        s += v[:, j] * v[:, j]
+    return np.sqrt(s, out=s)
 
 
 def skew(w) -> np.ndarray:

@@ -36,14 +36,19 @@ _NEIGHBOUR_COS = np.cos(np.radians(42.0))
 AXIS_NAMES = ("X", "Y", "Z")
 
 
-def cell_index(directions: np.ndarray) -> np.ndarray:
-    """Cell number 0..99 of each direction (rows of a (n, 3) array; need not be unit length)."""
+def cell_index(directions: np.ndarray, norms: np.ndarray | None = None) -> np.ndarray:
+    """Cell number 0..99 of each direction (rows of a (n, 3) array; need not be unit length;
+    ``norms``: their lengths, when the caller has them)."""
     v = np.asarray(directions, dtype=float)
-    norm = rownorm(v)
+    norm = rownorm(v) if norms is None else norms
     norm = np.where(norm > 0, norm, 1.0)
     z = np.clip(v[:, 2] / norm, -1.0, 1.0)
-    # band j holds z in (edge[j+1], edge[j]]; searchsorted on the ascending reversed edges
-    band = len(BAND_CELLS) - np.searchsorted(BAND_EDGES_Z[::-1], z, side="left")
+    # band j holds z in (edge[j+1], edge[j]]: the number of ascending edges below z, counted by
+    # comparisons (what searchsorted(side="left") returns, several times faster on seven edges)
+    below = np.zeros(len(z), dtype=np.intp)
+    for edge in BAND_EDGES_Z[::-1]:
+        below += z > edge
+    band = len(BAND_CELLS) - below
     band = np.clip(band, 0, len(BAND_CELLS) - 1)
     lon = np.mod(np.arctan2(v[:, 1], v[:, 0]), 2 * np.pi)
     k = np.asarray(BAND_CELLS)[band]

@@ -79,7 +79,6 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..geometry import rownorm
 
 HUBER_C = 1.345
 TUKEY_C = 4.685
@@ -145,69 +144,119 @@ def norm_residuals(theta: np.ndarray, x: np.ndarray, model: str) -> np.ndarray:
     """|M(x - b)| - 1: the magnitude error of the calibrated readings, in units of the field."""
     d = x.shape[1]
     M = matrix_of(model, d, theta[d:])
-    return rownorm((x - theta[:d]) @ M) - 1.0
+    Y = M @ (_columns(x) - theta[:d, None])
+    return _colnorm(Y) - 1.0
 
 
 def norm_jacobian(theta: np.ndarray, x: np.ndarray, model: str):
     """Norm residuals and their Jacobian, eq. (2): (r (n,), J (n, p))."""
     d = x.shape[1]
     M = matrix_of(model, d, theta[d:])
-    e = x - theta[:d]
-    y = e @ M  # M symmetric
-    nrm = rownorm(y)
-    u = y / np.maximum(nrm, 1e-12)[:, None]
-    J = np.empty((len(x), n_params(model, d)))
-    J[:, :d] = -(u @ M)
-    J[:, d:] = _bilinear(u, e, model, d)
-    return nrm - 1.0, J
+    E = _columns(x) - theta[:d, None]
+    Y = M @ E  # M symmetric
+    nrm = _colnorm(Y)
+    U = Y / np.maximum(nrm, 1e-12)
+    J = np.empty((n_params(model, d), len(x)))
+    J[:d] = -(M @ U)
+    _bilinear(U, E, model, d, out=J[d:])
+    return nrm - 1.0, J.T
 
 
-def _bilinear(a: np.ndarray, b: np.ndarray, model: str, d: int) -> np.ndarray:
-    """(n, k) array of a_i^T E_p b_i for the model's symmetric basis (E_p of :func:`basis`):
-    a_j b_j for a diagonal entry, a_j b_k + a_k b_j for an off-diagonal one, sum_j a_j b_j for the
-    sphere."""
-    ab = a * b
+# The kernels below work on the readings as columns (d, n): numpy's elementwise operations and
+# reductions over d rows of n contiguous values run at memory speed, where the (n, d) layout's
+# reductions over rows of three values cost several times more (most of a fit's time).
+
+def _columns(x: np.ndarray) -> np.ndarray:
+    """The readings (n, d) as a contiguous (d, n) array."""
+    return np.ascontiguousarray(np.asarray(x, dtype=float).T)
+
+
+def _colnorm(Y: np.ndarray) -> np.ndarray:
+    """Euclidean norm of every column of a (d, n) array."""
+    s = Y[0] * Y[0]
+    for j in range(1, len(Y)):
+        s += Y[j] * Y[j]
+    return np.sqrt(s, out=s)
+
+
+@lru_cache(maxsize=None)
+def _pairs(d: int):
+    """Row indices (j, k), j < k, of the full model's off-diagonal parameters, in basis order."""
+    jj = np.array([j for j in range(d) for k in range(j + 1, d)], dtype=np.intp)
+    kk = np.array([k for j in range(d) for k in range(j + 1, d)], dtype=np.intp)
+    return jj, kk
+
+
+def _bilinear(a: np.ndarray, b: np.ndarray, model: str, d: int, out: np.ndarray | None = None) -> np.ndarray:
+    """(k, n) array of a_i^T E_p b_i for the model's symmetric basis (E_p of :func:`basis`), with
+    a and b given as columns (d, n): a_j b_j for a diagonal entry, a_j b_k + a_k b_j for an
+    off-diagonal one, sum_j a_j b_j for the sphere."""
+    if out is None:
+        out = np.empty((n_params(model, d) - d, a.shape[1]))
     if model == "sphere":
-        return ab.sum(axis=1, keepdims=True)
-    if model == "axis":
-        return ab
-    cross = [a[:, j] * b[:, k] + a[:, k] * b[:, j] for j in range(d) for k in range(j + 1, d)]
-    return np.column_stack([ab] + cross)
+        np.multiply(a[0], b[0], out=out[0])
+        for j in range(1, d):
+            out[0] += a[j] * b[j]
+        return out
+    np.multiply(a, b, out=out[:d])
+    if model == "full":
+        jj, kk = _pairs(d)
+        cross = out[d:]
+        np.multiply(a[jj], b[kk], out=cross)
+        cross += a[kk] * b[jj]
+    return out
+
+
+def _distances_cols(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
+    """Distances (4) of readings given as columns X (d, n)."""
+    d = len(X)
+    M = matrix_of(model, d, theta[d:])
+    Y = M @ (X - theta[:d, None])
+    n = np.maximum(_colnorm(Y), 1e-12)
+    g = np.maximum(_colnorm(M @ (Y / n)), 1e-12)
+    return (n - 1.0) / g
+
+
+def _distance_jacobian_cols(theta: np.ndarray, X: np.ndarray, model: str):
+    """Distances (4) and their Jacobian (5) of readings given as columns X (d, n): (r (n,), J (p, n))."""
+    d = len(X)
+    M = matrix_of(model, d, theta[d:])
+    E = X - theta[:d, None]
+    Y = M @ E
+    n = np.maximum(_colnorm(Y), 1e-12)
+    U = Y / n
+    Mu = M @ U
+    g = np.maximum(_colnorm(Mu), 1e-12)
+    V = Mu / g
+    W = M @ V
+    wu = W[0] * U[0]
+    for j in range(1, d):
+        wu += W[j] * U[j]
+    T = W - wu * U
+    r = (n - 1.0) / g
+    J = np.empty((n_params(model, d), X.shape[1]))
+    rg = r / g
+    J[:d] = (-Mu) / g + rg * ((M @ T) / n)
+    T /= n
+    k = len(J) - d
+    dn = _bilinear(U, E, model, d, out=J[d:])
+    dg = _bilinear(V, U, model, d, out=np.empty((k, X.shape[1])))
+    dg += _bilinear(T, E, model, d, out=np.empty((k, X.shape[1])))
+    dn /= g
+    dg *= rg
+    dn -= dg
+    return r, J
 
 
 def distances(theta: np.ndarray, x: np.ndarray, model: str) -> np.ndarray:
     """Signed distances to the fitted surface in the raw (normalised) frame, eq. (4)."""
-    d = x.shape[1]
-    M = matrix_of(model, d, theta[d:])
-    y = (x - theta[:d]) @ M
-    n = rownorm(y)
-    u = y / np.maximum(n, 1e-12)[:, None]
-    g = rownorm(u @ M)
-    return (n - 1.0) / np.maximum(g, 1e-12)
+    return _distances_cols(theta, _columns(x), model)
 
 
 def distance_jacobian(theta: np.ndarray, x: np.ndarray, model: str):
     """Distances (4) and their Jacobian (5): (r (n,), J (n, p))."""
-    d = x.shape[1]
-    M = matrix_of(model, d, theta[d:])
-    e = x - theta[:d]
-    y = e @ M
-    n = np.maximum(rownorm(y), 1e-12)
-    u = y / n[:, None]
-    Mu = u @ M
-    g = np.maximum(rownorm(Mu), 1e-12)
-    v = Mu / g[:, None]
-    w = v @ M
-    t = w - np.einsum("ij,ij->i", w, u)[:, None] * u
-    r = (n - 1.0) / g
-    J = np.empty((len(x), n_params(model, d)))
-    rg = (r / g)[:, None]
-    J[:, :d] = (-Mu) / g[:, None] + rg * ((t @ M) / n[:, None])
-    tn = t / n[:, None]
-    dn = _bilinear(u, e, model, d)
-    dg = _bilinear(v, u, model, d) + _bilinear(tn, e, model, d)
-    J[:, d:] = dn / g[:, None] - rg * dg
-    return r, J
+    r, J = _distance_jacobian_cols(theta, _columns(x), model)
+    return r, J.T
 
 
 @dataclass(frozen=True)
@@ -350,9 +399,10 @@ class Refined:
     converged: bool = True  # False: a stage used all its iterations (the optimum runs away along a ridge)
 
 
-def _objective(theta, x, model, loss, sigma, prior):
-    r = distances(theta, x, model)
-    q, _ = prior_residuals(theta, x.shape[1], model, prior)
+def _objective(theta, X, model, loss, sigma, prior):
+    """Objective of eq. (3) and the distances, readings as columns X (d, n)."""
+    r = _distances_cols(theta, X, model)
+    q, _ = prior_residuals(theta, len(X), model, prior)
     return float(np.sum(rho(r / sigma, loss)) + 0.5 * q @ q), r
 
 
@@ -363,17 +413,18 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
     Returns ``(theta, objective, iterations, converged)``; ``converged`` is False when all
     ``max_iter`` iterations were used (a well-posed fit needs fewer than 40; one that needs more is
     sliding along a ridge of the objective towards a degenerate quadric)."""
+    X = _columns(x)
     lam = 1e-3
-    f, _ = _objective(theta, x, model, loss, sigma, prior)
+    f, _ = _objective(theta, X, model, loss, sigma, prior)
     it = 0
     converged = False
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is returned)
-        r, J = distance_jacobian(theta, x, model)
+        r, J = _distance_jacobian_cols(theta, X, model)
         w = weights(r / sigma, loss)
-        q, Jq = prior_residuals(theta, x.shape[1], model, prior)
-        Jw = J * w[:, None]
-        A = Jw.T @ J / sigma**2 + Jq.T @ Jq
-        g = Jw.T @ r / sigma**2 + Jq.T @ q
+        q, Jq = prior_residuals(theta, len(X), model, prior)
+        Jw = J * w
+        A = Jw @ J.T / sigma**2 + Jq.T @ Jq
+        g = Jw @ r / sigma**2 + Jq.T @ q
         improved = False
         for _ in range(30):
             H = A + lam * np.diag(np.maximum(np.diag(A), 1e-12))
@@ -383,7 +434,7 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
                 lam *= 10
                 continue
             cand = theta + step
-            f_new, _ = _objective(cand, x, model, loss, sigma, prior)
+            f_new, _ = _objective(cand, X, model, loss, sigma, prior)
             if np.isfinite(f_new) and f_new <= f:
                 improved = True
                 break
@@ -475,7 +526,7 @@ def refine(x: np.ndarray, model: str, theta0: np.ndarray, *, robust: bool = True
         inlier = np.abs(r) <= TUKEY_C * sigma
     else:
         inlier = np.ones(len(r), dtype=bool)
-    f, _ = _objective(theta, x, model, loss, sigma, prior)
+    f, _ = _objective(theta, _columns(x), model, loss, sigma, prior)
     _, Jq = prior_residuals(theta, d, model, prior)
     Ji = J[inlier]
     corr_time = correlation_time(np.where(inlier, r, 0.0))

@@ -24,6 +24,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from ..errors import InputError, InsufficientDataError
+from ..geometry import rownorm
 from ..profiling import stage
 from . import algebraic, geometric, screen as screen_mod
 
@@ -36,6 +37,8 @@ MIN_SPREAD = 1e-100  # below this are refused: the problem is scale-free, but no
 def usable_rows(x: np.ndarray) -> np.ndarray:
     """Mask of the rows of an (n, 3) float array with three finite values within +-MAX_ABS."""
     with np.errstate(invalid="ignore"):
+        if x.size and float(np.max(np.abs(x))) <= MAX_ABS:  # one reduction in the common case
+            return np.ones(len(x), dtype=bool)
         return np.all(np.abs(x) <= MAX_ABS, axis=1)
 
 
@@ -176,11 +179,24 @@ def normalisation(x: np.ndarray) -> tuple[np.ndarray, float]:
     neither 1e300 nor 1e-300 over- or underflows when squared."""
     m = float(np.max(np.abs(x))) if len(x) else 0.0
     k = float(2.0 ** np.round(np.log2(m))) if np.isfinite(m) and m > 0 else 1.0
-    xs = x / k
-    c = xs.mean(axis=0)
-    d = xs - c
-    s = float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d))))
-    return c * k, s * k
+    if len(x) <= _NORM_BLOCK:
+        xs = x / k
+        c = xs.mean(axis=0)
+        s = float(np.sqrt(np.mean(np.square(rownorm(xs - c)))))
+        return c * k, s * k
+    # block by block (in cache), two passes: the mean, then the mean squared distance to it
+    tot = np.zeros(x.shape[1])
+    for i in range(0, len(x), _NORM_BLOCK):
+        tot += (x[i:i + _NORM_BLOCK] / k).sum(axis=0)
+    c = tot / len(x)
+    ss = 0.0
+    for i in range(0, len(x), _NORM_BLOCK):
+        d = rownorm(x[i:i + _NORM_BLOCK] / k - c)
+        ss += float(d @ d)
+    return c * k, float(np.sqrt(ss / len(x))) * k
+
+
+_NORM_BLOCK = 65536
 
 
 def check_spread(s: float, c: np.ndarray, n: int) -> None:

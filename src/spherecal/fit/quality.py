@@ -44,6 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..quality import GOOD, Quality
+from ..geometry import rownorm
 from . import coverage as cov_mod
 
 def predicted_norm_error(offset, matrix, field, covariance, directions) -> np.ndarray:
@@ -100,26 +101,29 @@ class _CloudStats:
 
     def add(self, raw, h, hp, inlier):
         F = self.F
-        mag_raw = np.sqrt(np.einsum("ij,ij->i", raw, raw))
+        mag_raw = rownorm(raw)
         self.raw_sum += float(mag_raw.sum())
         self.raw_sumsq += float(mag_raw @ mag_raw)
-        self.raw_rel2 += float(np.sum((mag_raw / F - 1.0) ** 2))
+        rel = mag_raw / F - 1.0
+        self.raw_rel2 += float(rel @ rel)
         self.n += len(raw)
-        hi, hpi = h[inlier], hp[inlier]
+        every = bool(inlier.all())
+        hi = h if every else h[inlier]
         if not len(hi):
             return
-        m = np.sqrt(np.einsum("ij,ij->i", hpi, hpi))
+        nh = rownorm(hi)
+        m = nh if hp is h else rownorm(hp if every else hp[inlier])
         e = m - F
         self.e2_in += float(e @ e)
         self.n_in += len(hi)
         self.mag_sum += float(m.sum())
         self.mag_sumsq += float(m @ m)
-        cells = cov_mod.cell_index(hi)
+        cells = cov_mod.cell_index(hi, nh)
         self.counts += np.bincount(cells, minlength=cov_mod.N_CELLS)
         for k in range(3):
             self.cell_sums[:, k] += np.bincount(cells, weights=hi[:, k], minlength=cov_mod.N_CELLS)
-        nh = np.sqrt(np.einsum("ij,ij->i", hi, hi))
-        self.dir_sum += (hi / np.maximum(nh, 1e-300)[:, None]).sum(axis=0)
+        inv = 1.0 / np.maximum(nh, 1e-300)
+        self.dir_sum += inv @ hi
 
 
 def build_warnings(q: dict, sensor: str | None, planar_note: str | None) -> list[str]:

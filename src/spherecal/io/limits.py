@@ -25,6 +25,11 @@ def _typical(x) -> float:
     if x.size == 0:
         return 0.0
     x = x.reshape(len(x), -1)
+    if np.isfinite(x).all():  # the common case: the largest |component| column by column
+        rows = np.abs(x[:, 0])
+        for j in range(1, x.shape[1]):
+            np.maximum(rows, np.abs(x[:, j]), out=rows)
+        return float(np.median(rows)) if rows.size else 0.0
     with np.errstate(invalid="ignore"):
         a = np.where(np.isfinite(x), np.abs(x), np.nan)
         rows = np.nanmax(np.where(np.all(np.isnan(a), axis=1, keepdims=True), 0.0, a), axis=1)

@@ -314,11 +314,98 @@ def _parse_arrow(block: bytes, info: TableInfo) -> np.ndarray | None:
     return np.column_stack([c.to_numpy() for c in table.columns])
 
 
+_FAST_CODES = frozenset(b"0123456789-+.\n")  # bytes of a number or a line end (not delimiters)
+_MAX_TOKEN = 16  # bytes of one number on the fast path: at most 15 digits, exact as int64 and float64
+
+
+def _parse_decimal(block: bytes, info: TableInfo) -> np.ndarray | None:
+    """The common case at memory speed: integers or fixed-point decimals (``-12``, ``3.250``), one
+    delimiter character, every line complete. Each column's numbers must all have the same number
+    of decimals (what ``printf("%.3f")`` writes); the digits are read as integers by numpy's C
+    parser and divided by the power of ten, which is the correctly rounded value ``strtod`` gives
+    (both operands are exact in float64 and IEEE division rounds correctly), so the array is the
+    one ``numpy.loadtxt`` reads. None on anything else (exponents, comments, blank lines, varying
+    decimals, a missing field): the general parsers read such a block and report a bad line."""
+    delim = info.delimiter
+    if delim is None or len(delim) != 1 or not block:
+        return None
+    ncol = info.n_columns
+    b = np.frombuffer(block, dtype=np.uint8)
+    if b"\r" in block:
+        b = b[b != 13]
+    if b[-1] != 10:
+        b = np.append(b, np.uint8(10))
+    dcode = ord(delim)
+    if dcode in _FAST_CODES:
+        return None
+    seps = np.flatnonzero((b == dcode) | (b == 10))
+    if len(seps) == 0 or len(seps) % ncol:
+        return None
+    kinds = b[seps].reshape(-1, ncol)
+    if (kinds[:, -1] != 10).any() or (ncol > 1 and (kinds[:, :-1] == 10).any()):
+        return None  # a line with too few or too many fields
+    starts = np.empty_like(seps)
+    starts[0] = 0
+    starts[1:] = seps[:-1] + 1
+    width = seps - starts
+    if width.min() < 1 or width.max() > _MAX_TOKEN:
+        return None  # an empty field or a number too long to be exact
+    digit = (b >= 48) & (b <= 57)
+    signs = np.flatnonzero((b == 45) | (b == 43))
+    if len(signs):  # a sign opens its field and is followed by a digit or a point and a digit
+        after = b[signs + 1]
+        if (signs > 0).any() and not np.isin(b[signs[signs > 0] - 1], (dcode, 10)).all():
+            return None
+        if not (digit[signs + 1] | ((after == 46) & digit[np.minimum(signs + 2, len(b) - 1)])).all():
+            return None
+    dots = np.flatnonzero(b == 46)
+    if np.count_nonzero(digit) + len(seps) + len(signs) + len(dots) != len(b):
+        return None  # a byte that is not a digit, sign, point, delimiter or line end
+    if len(dots) and not (digit[np.maximum(dots - 1, 0)] & (dots > 0) | digit[dots + 1]).all():
+        return None  # a point with no digit beside it
+    scale = None
+    if len(dots):
+        tok = np.searchsorted(seps, dots)  # the field each point is in
+        if len(tok) > 1 and (np.diff(tok) == 0).any():
+            return None  # two points in one field
+        has = np.zeros(len(seps), dtype=bool)
+        has[tok] = True
+        decimals = np.zeros(len(seps), dtype=np.int64)
+        decimals[tok] = seps[tok] - dots - 1
+        has, decimals = has.reshape(-1, ncol), decimals.reshape(-1, ncol)
+        if (has != has[0]).any() or (decimals != decimals[0]).any():
+            return None  # a column whose numbers differ in their decimals
+        scale = 10.0 ** decimals[0]
+    b_signed = b
+    if scale is not None:
+        b = b[b != 46]
+    text = b.tobytes().replace(b"\n", delim.encode()).decode("ascii")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            vals = np.fromstring(text, dtype=np.int64, sep=delim)
+    except (ValueError, DeprecationWarning):
+        return None
+    if len(vals) != len(seps):
+        return None
+    out = vals.astype(float)
+    zeros = np.flatnonzero(vals == 0)
+    if len(zeros):  # "-0" and "-0.00" are negative zeros, as strtod reads them
+        out[zeros[b_signed[starts[zeros]] == 45]] = -0.0
+    out = out.reshape(-1, ncol)
+    if scale is not None:
+        out /= scale
+    return out
+
+
 def _parse_block(block: bytes, info: TableInfo, first_line: int, fast: bool = False) -> np.ndarray:
-    """pyarrow's CSV reader (``fast``: a large file, when it is installed and the block is plain),
-    else numpy's C parser, on a block of whole lines; on any irregularity the line-by-line parser
-    finds the bad line and reports it with its number."""
-    arr = _parse_arrow(block, info) if fast else None
+    """The fixed-point fast path (:func:`_parse_decimal`), else pyarrow's CSV reader (``fast``: a
+    large file, when it is installed and the block is plain), else numpy's C parser, on a block of
+    whole lines; on any irregularity the line-by-line parser finds the bad line and reports it with
+    its number."""
+    arr = _parse_decimal(block, info)
+    if arr is None and fast:
+        arr = _parse_arrow(block, info)
     if arr is not None:
         return arr
     try:
