@@ -22,6 +22,15 @@ def rownorm(v: np.ndarray) -> np.ndarray:
     return np.sqrt(s, out=s)
 
 
+def colnorm(Y: np.ndarray) -> np.ndarray:
+    """Euclidean norm of every column of a (d, n) array (readings stored as columns, the layout the
+    fit's inner loops use: each operation runs over n contiguous values)."""
+    s = Y[0] * Y[0]
+    for j in range(1, len(Y)):
+        s += Y[j] * Y[j]
+    return np.sqrt(s, out=s)
+
+
 def skew(w) -> np.ndarray:
     """The skew-symmetric matrix [w]x with [w]x v = w x v.
 

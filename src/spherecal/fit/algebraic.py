@@ -66,12 +66,33 @@ def design(x: np.ndarray) -> np.ndarray:
                             2 * x0, 2 * y0, 2 * z0, np.ones_like(x0)])
 
 
+def design_rows(X: np.ndarray) -> np.ndarray:
+    """The transposed design matrix (10, n) of readings given as columns X (3, n)."""
+    x0, y0, z0 = X[0], X[1], X[2]
+    D = np.empty((10, X.shape[1]))
+    np.multiply(x0, x0, out=D[0])
+    np.multiply(y0, y0, out=D[1])
+    np.multiply(z0, z0, out=D[2])
+    np.multiply(y0, z0, out=D[3])
+    np.multiply(x0, z0, out=D[4])
+    np.multiply(x0, y0, out=D[5])
+    D[3:6] *= 2
+    np.multiply(X, 2, out=D[6:9])
+    D[9] = 1.0
+    return D
+
+
+def moment_sum(X: np.ndarray) -> np.ndarray:
+    """Sum of D D^T (10 x 10) over readings given as columns X (3, n)."""
+    D = design_rows(X)
+    return D @ D.T
+
+
 def moment_matrix(x: np.ndarray, chunk: int = 65536) -> np.ndarray:
     """S = mean of D D^T (10 x 10); it holds every raw moment of degree <= 4 (in bounded memory)."""
     S = np.zeros((10, 10))
     for i in range(0, len(x), chunk):
-        d = design(x[i:i + chunk])
-        S += d.T @ d
+        S += moment_sum(np.ascontiguousarray(x[i:i + chunk].T))
     return S / len(x)
 
 

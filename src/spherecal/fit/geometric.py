@@ -79,6 +79,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..geometry import colnorm
 
 HUBER_C = 1.345
 TUKEY_C = 4.685
@@ -145,7 +146,7 @@ def norm_residuals(theta: np.ndarray, x: np.ndarray, model: str) -> np.ndarray:
     d = x.shape[1]
     M = matrix_of(model, d, theta[d:])
     Y = M @ (_columns(x) - theta[:d, None])
-    return _colnorm(Y) - 1.0
+    return colnorm(Y) - 1.0
 
 
 def norm_jacobian(theta: np.ndarray, x: np.ndarray, model: str):
@@ -154,7 +155,7 @@ def norm_jacobian(theta: np.ndarray, x: np.ndarray, model: str):
     M = matrix_of(model, d, theta[d:])
     E = _columns(x) - theta[:d, None]
     Y = M @ E  # M symmetric
-    nrm = _colnorm(Y)
+    nrm = colnorm(Y)
     U = Y / np.maximum(nrm, 1e-12)
     J = np.empty((n_params(model, d), len(x)))
     J[:d] = -(M @ U)
@@ -169,14 +170,6 @@ def norm_jacobian(theta: np.ndarray, x: np.ndarray, model: str):
 def _columns(x: np.ndarray) -> np.ndarray:
     """The readings (n, d) as a contiguous (d, n) array."""
     return np.ascontiguousarray(np.asarray(x, dtype=float).T)
-
-
-def _colnorm(Y: np.ndarray) -> np.ndarray:
-    """Euclidean norm of every column of a (d, n) array."""
-    s = Y[0] * Y[0]
-    for j in range(1, len(Y)):
-        s += Y[j] * Y[j]
-    return np.sqrt(s, out=s)
 
 
 @lru_cache(maxsize=None)
@@ -212,8 +205,8 @@ def _distances_cols(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
     d = len(X)
     M = matrix_of(model, d, theta[d:])
     Y = M @ (X - theta[:d, None])
-    n = np.maximum(_colnorm(Y), 1e-12)
-    g = np.maximum(_colnorm(M @ (Y / n)), 1e-12)
+    n = np.maximum(colnorm(Y), 1e-12)
+    g = np.maximum(colnorm(M @ (Y / n)), 1e-12)
     return (n - 1.0) / g
 
 
@@ -223,10 +216,10 @@ def _distance_jacobian_cols(theta: np.ndarray, X: np.ndarray, model: str):
     M = matrix_of(model, d, theta[d:])
     E = X - theta[:d, None]
     Y = M @ E
-    n = np.maximum(_colnorm(Y), 1e-12)
+    n = np.maximum(colnorm(Y), 1e-12)
     U = Y / n
     Mu = M @ U
-    g = np.maximum(_colnorm(Mu), 1e-12)
+    g = np.maximum(colnorm(Mu), 1e-12)
     V = Mu / g
     W = M @ V
     wu = W[0] * U[0]

@@ -68,7 +68,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InsufficientDataError
-from ..geometry import rownorm
+from ..geometry import colnorm, rownorm
 from . import algebraic
 
 MIN_READINGS = 30  # below this a robust scale is meaningless (the robust fit is off as well)
@@ -110,6 +110,13 @@ class Screen:
             return np.ones(len(x), dtype=bool)
         e = (np.asarray(x, dtype=float) - self.centre) @ self.matrix
         return np.abs(rownorm(e) - 1.0) <= self.limit
+
+    def keeps_columns(self, X: np.ndarray) -> np.ndarray:
+        """:meth:`keeps` of readings given as columns X (3, n)."""
+        if self.centre is None:
+            return np.ones(X.shape[1], dtype=bool)
+        e = self.matrix.T @ (X - self.centre[:, None])
+        return np.abs(colnorm(e) - 1.0) <= self.limit
 
 
 def _pow2_scale(x: np.ndarray) -> float:

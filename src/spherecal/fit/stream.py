@@ -54,19 +54,23 @@ class MomentAccumulator:
     def add(self, block: np.ndarray) -> None:
         x = np.asarray(block, dtype=float)
         ok = usable_rows(x)
-        self.n_dropped += int(len(x) - ok.sum())
-        x = x[ok]
-        if not len(x):
+        n_ok = int(np.count_nonzero(ok))
+        self.n_dropped += len(x) - n_ok
+        self.add_columns(np.ascontiguousarray((x if n_ok == len(x) else x[ok]).T))
+
+    def add_columns(self, X: np.ndarray) -> None:
+        """Usable readings given as columns X (3, k)."""
+        if not X.shape[1]:
             return
         if self.c0 is None:
-            self.c0 = x.mean(axis=0)
-            spread = float(np.abs(x - self.c0).max())
+            self.c0 = X.mean(axis=1)
+            spread = float(np.abs(X - self.c0[:, None]).max())
             self.s0 = spread if spread > 0 else max(1.0, float(np.abs(self.c0).max()))
-        xp = (x - self.c0) / self.s0
-        D = algebraic.design(xp)
-        self.S += D.T @ D
-        self.sum += xp.sum(axis=0)
-        self.n += len(x)
+        P = X - self.c0[:, None]
+        P /= self.s0
+        self.S += algebraic.moment_sum(P)
+        self.sum += P.sum(axis=1)
+        self.n += X.shape[1]
 
     def normalisation(self):
         """(c, s, S_n): mean, RMS radius and the moment matrix in normalised coordinates."""
@@ -113,16 +117,20 @@ class SpreadReservoir:
 
     def add_rows(self, x: np.ndarray, gidx: np.ndarray) -> None:
         """Finite readings with their row numbers in the whole recording."""
-        if not len(x):
+        self.add_columns(np.ascontiguousarray(np.asarray(x, dtype=float).T), gidx)
+
+    def add_columns(self, X: np.ndarray, gidx: np.ndarray) -> None:
+        """Finite readings given as columns X (3, k), with their row numbers in the whole recording."""
+        if not X.shape[1]:
             return
-        cells = fine_cells((x - self.centre) @ self.W)
-        keys = self.rng.random(len(x))
+        cells = fine_cells(self.W.T @ (X - self.centre[:, None]), columns=True)
+        keys = self.rng.random(X.shape[1])
         # a reading whose key is not below the largest kept in its (full) cell cannot enter: drop it
         # before sorting (the same result, and most readings of a long recording go here)
         enter = keys < self.limit[cells]
         if not np.any(enter):
             return
-        cells, keys, x, gidx = cells[enter], keys[enter], x[enter], gidx[enter]
+        cells, keys, x, gidx = cells[enter], keys[enter], X[:, enter].T, gidx[enter]
         K = np.concatenate([self.keys, keys])
         C = np.concatenate([self.cells, cells])
         R = np.concatenate([self.rows, x])
@@ -154,7 +162,9 @@ class UniformSample:
 
     def add(self, block: np.ndarray) -> None:
         x = np.asarray(block, dtype=float)
-        x = x[usable_rows(x)]
+        ok = usable_rows(x)
+        if not ok.all():
+            x = x[ok]
         if not len(x):
             return
         k = self.rng.random(len(x))
@@ -205,17 +215,22 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
         for b in stage_iter("pass 2 over the readings (screen, moments, spread sample)", make_blocks()):
             x = np.asarray(b, dtype=float)
             ok = usable_rows(x)
+            X = np.ascontiguousarray(x.T)  # columns: every step below runs over contiguous rows
+            every = bool(ok.all())
             keep = ok.copy()
             if sc is not None:
-                keep[ok] = sc.keeps(x[ok])
-            gone = np.flatnonzero(ok & ~keep)
-            n_rejected += len(gone)
-            if len(rejected) < MAX_REJECTED_ROWS:
-                rejected.extend((gone + seen)[:MAX_REJECTED_ROWS - len(rejected)].tolist())
-            n_dropped += int(len(x) - ok.sum())
-            acc.add(x[keep])
+                keep[ok] = sc.keeps_columns(X if every else X[:, ok])
+            n_keep = int(np.count_nonzero(keep))
+            if n_keep < len(x):
+                gone = np.flatnonzero(ok & ~keep)
+                n_rejected += len(gone)
+                if len(rejected) < MAX_REJECTED_ROWS:
+                    rejected.extend((gone + seen)[:MAX_REJECTED_ROWS - len(rejected)].tolist())
+                X = X[:, keep]
+            n_dropped += len(x) - int(np.count_nonzero(ok))
+            acc.add_columns(X)
             if res is not None:
-                res.add_rows(x[keep], np.flatnonzero(keep) + seen)
+                res.add_columns(X, (np.flatnonzero(keep) if n_keep < len(x) else np.arange(len(x))) + seen)
             seen += len(x)
         acc.n_dropped = n_dropped
     c, s, Sn = acc.normalisation()

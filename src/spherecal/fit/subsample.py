@@ -11,18 +11,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import rownorm
+from ..geometry import colnorm
 
 
 N_FINE = 400  # cells of fine_cells at its default size
 
 
-def fine_cells(directions: np.ndarray, bands: int = 20, sectors: int = 20) -> np.ndarray:
-    v = np.asarray(directions, dtype=float)
-    nrm = np.maximum(rownorm(v), 1e-300)
-    z = np.clip(v[:, 2] / nrm, -1.0, 1.0)
+def fine_cells(directions: np.ndarray, bands: int = 20, sectors: int = 20, *, columns: bool = False) -> np.ndarray:
+    """Cell of each direction on the ``bands x sectors`` grid; ``directions`` (n, 3), or (3, n)
+    with ``columns`` (the faster layout)."""
+    V = np.asarray(directions, dtype=float)
+    V = V if columns else V.T
+    nrm = np.maximum(colnorm(V), 1e-300)
+    z = np.clip(V[2] / nrm, -1.0, 1.0)
     band = np.minimum(((1.0 - z) / 2.0 * bands).astype(int), bands - 1)
-    lon = np.mod(np.arctan2(v[:, 1], v[:, 0]), 2 * np.pi)
+    lon = np.mod(np.arctan2(V[1], V[0]), 2 * np.pi)
     sector = np.minimum((lon / (2 * np.pi) * sectors).astype(int), sectors - 1)
     return (band * sectors + sector).astype(np.int16)
 
