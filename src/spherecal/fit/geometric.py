@@ -200,45 +200,54 @@ def _bilinear(a: np.ndarray, b: np.ndarray, model: str, d: int, out: np.ndarray 
     return out
 
 
-def _distances_cols(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
-    """Distances (4) of readings given as columns X (d, n)."""
-    d = len(X)
-    M = matrix_of(model, d, theta[d:])
-    Y = M @ (X - theta[:d, None])
-    n = np.maximum(colnorm(Y), 1e-12)
-    g = np.maximum(colnorm(M @ (Y / n)), 1e-12)
-    return (n - 1.0) / g
-
-
-def _distance_jacobian_cols(theta: np.ndarray, X: np.ndarray, model: str):
-    """Distances (4) and their Jacobian (5) of readings given as columns X (d, n): (r (n,), J (p, n))."""
+def _surface(theta: np.ndarray, X: np.ndarray, model: str) -> tuple:
+    """The quantities of eq. (4) for readings given as columns X (d, n): (r, M, E, n, U, Mu, g);
+    the Jacobian (5) at the same theta reuses them (an accepted LM step's objective has them)."""
     d = len(X)
     M = matrix_of(model, d, theta[d:])
     E = X - theta[:d, None]
     Y = M @ E
     n = np.maximum(colnorm(Y), 1e-12)
-    U = Y / n
+    U = np.divide(Y, n, out=Y)
     Mu = M @ U
     g = np.maximum(colnorm(Mu), 1e-12)
+    r = (n - 1.0) / g
+    return r, M, E, n, U, Mu, g
+
+
+def _distances_cols(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
+    """Distances (4) of readings given as columns X (d, n)."""
+    return _surface(theta, X, model)[0]
+
+
+def _jacobian_of(surface: tuple, model: str) -> np.ndarray:
+    """The Jacobian (5), (p, n), from the quantities :func:`_surface` returns."""
+    r, M, E, n, U, Mu, g = surface
+    d, m = E.shape
     V = Mu / g
     W = M @ V
     wu = W[0] * U[0]
     for j in range(1, d):
         wu += W[j] * U[j]
     T = W - wu * U
-    r = (n - 1.0) / g
-    J = np.empty((n_params(model, d), X.shape[1]))
+    J = np.empty((n_params(model, d), m))
     rg = r / g
     J[:d] = (-Mu) / g + rg * ((M @ T) / n)
     T /= n
     k = len(J) - d
     dn = _bilinear(U, E, model, d, out=J[d:])
-    dg = _bilinear(V, U, model, d, out=np.empty((k, X.shape[1])))
-    dg += _bilinear(T, E, model, d, out=np.empty((k, X.shape[1])))
+    dg = _bilinear(V, U, model, d, out=np.empty((k, m)))
+    dg += _bilinear(T, E, model, d, out=np.empty((k, m)))
     dn /= g
     dg *= rg
     dn -= dg
-    return r, J
+    return J
+
+
+def _distance_jacobian_cols(theta: np.ndarray, X: np.ndarray, model: str):
+    """Distances (4) and their Jacobian (5) of readings given as columns X (d, n): (r (n,), J (p, n))."""
+    surface = _surface(theta, X, model)
+    return surface[0], _jacobian_of(surface, model)
 
 
 def distances(theta: np.ndarray, x: np.ndarray, model: str) -> np.ndarray:
@@ -392,11 +401,31 @@ class Refined:
     converged: bool = True  # False: a stage used all its iterations (the optimum runs away along a ridge)
 
 
+def _prior_value(theta, d, model, prior) -> float:
+    """Half the squared norm of the prior rows of :func:`prior_residuals` (without their Jacobian)."""
+    prior = _as_prior(prior)
+    tau = prior.tau
+    iso = model != "sphere" and tau is not None and tau > 0 and np.isfinite(tau)
+    gain = bool(prior.gain_sigma) and prior.log_gain0 is not None
+    if not (iso or gain):
+        return 0.0
+    M = matrix_of(model, d, theta[d:])
+    v = 0.0
+    if iso:
+        jj, kk, w, delta, _, _ = _prior_layout(model, d)
+        q = w * (M[jj, kk] / (np.trace(M) / d) - delta) / tau
+        v += float(q @ q)
+    if gain:
+        sign, logdet = np.linalg.slogdet(M)
+        if sign > 0:
+            v += ((prior.log_gain0 + logdet / d) / prior.gain_sigma) ** 2
+    return 0.5 * v
+
+
 def _objective(theta, X, model, loss, sigma, prior):
-    """Objective of eq. (3) and the distances, readings as columns X (d, n)."""
-    r = _distances_cols(theta, X, model)
-    q, _ = prior_residuals(theta, len(X), model, prior)
-    return float(np.sum(rho(r / sigma, loss)) + 0.5 * q @ q), r
+    """Objective of eq. (3) and the :func:`_surface` quantities, readings as columns X (d, n)."""
+    surface = _surface(theta, X, model)
+    return float(np.sum(rho(surface[0] / sigma, loss))) + _prior_value(theta, len(X), model, prior), surface
 
 
 def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15):
@@ -407,27 +436,32 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
     ``max_iter`` iterations were used (a well-posed fit needs fewer than 40; one that needs more is
     sliding along a ridge of the objective towards a degenerate quadric)."""
     X = _columns(x)
+    d = len(X)
     lam = 1e-3
-    f, _ = _objective(theta, X, model, loss, sigma, prior)
+    f, surface = _objective(theta, X, model, loss, sigma, prior)
     it = 0
     converged = False
+    s2 = sigma**2
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is returned)
-        r, J = _distance_jacobian_cols(theta, X, model)
+        r = surface[0]
+        J = _jacobian_of(surface, model)
         w = weights(r / sigma, loss)
-        q, Jq = prior_residuals(theta, len(X), model, prior)
+        q, Jq = prior_residuals(theta, d, model, prior)
         Jw = J * w
-        A = Jw @ J.T / sigma**2 + Jq.T @ Jq
-        g = Jw @ r / sigma**2 + Jq.T @ q
+        A = Jw @ J.T / s2 + Jq.T @ Jq
+        g = Jw @ r / s2 + Jq.T @ q
+        damp = np.maximum(np.diag(A), 1e-12)
         improved = False
         for _ in range(30):
-            H = A + lam * np.diag(np.maximum(np.diag(A), 1e-12))
+            H = A.copy()
+            H[np.diag_indices_from(H)] += lam * damp
             try:
                 step = -np.linalg.solve(H, g)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
             cand = theta + step
-            f_new, _ = _objective(cand, X, model, loss, sigma, prior)
+            f_new, surf_new = _objective(cand, X, model, loss, sigma, prior)
             if np.isfinite(f_new) and f_new <= f:
                 improved = True
                 break
@@ -436,7 +470,7 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
             converged = True  # no step lowers the objective: a minimum to working precision
             break
         small = np.linalg.norm(step) <= tol * (1.0 + np.linalg.norm(theta))
-        theta, f_old, f = cand, f, f_new
+        theta, f_old, f, surface = cand, f, f_new, surf_new
         lam = max(lam / 10, 1e-12)
         if small or (f_old - f) <= ftol * max(f_old, 1e-300):
             converged = True

@@ -37,7 +37,7 @@ MIN_SPREAD = 1e-100  # below this are refused: the problem is scale-free, but no
 def usable_rows(x: np.ndarray) -> np.ndarray:
     """Mask of the rows of an (n, 3) float array with three finite values within +-MAX_ABS."""
     with np.errstate(invalid="ignore"):
-        if x.size and float(np.max(np.abs(x))) <= MAX_ABS:  # one reduction in the common case
+        if x.size and max(float(x.max()), -float(x.min())) <= MAX_ABS:  # the common case (NaN fails it)
             return np.ones(len(x), dtype=bool)
         return np.all(np.abs(x) <= MAX_ABS, axis=1)
 

@@ -111,12 +111,17 @@ class Screen:
         e = (np.asarray(x, dtype=float) - self.centre) @ self.matrix
         return np.abs(rownorm(e) - 1.0) <= self.limit
 
-    def keeps_columns(self, X: np.ndarray) -> np.ndarray:
-        """:meth:`keeps` of readings given as columns X (3, n)."""
+    def keeps_columns(self, X: np.ndarray, out: tuple | None = None) -> np.ndarray:
+        """:meth:`keeps` of readings given as columns X (3, n); ``out`` (a dict) receives the
+        screened directions ``e`` (3, n) and their lengths ``norm`` (a streamed pass reuses them)."""
         if self.centre is None:
             return np.ones(X.shape[1], dtype=bool)
         e = self.matrix.T @ (X - self.centre[:, None])
-        return np.abs(colnorm(e) - 1.0) <= self.limit
+        norm = colnorm(e)
+        if out is not None:
+            out["e"], out["norm"] = e, norm.copy()
+        norm -= 1.0
+        return np.abs(norm, out=norm) <= self.limit
 
 
 def _pow2_scale(x: np.ndarray) -> float:

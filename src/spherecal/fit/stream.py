@@ -119,11 +119,14 @@ class SpreadReservoir:
         """Finite readings with their row numbers in the whole recording."""
         self.add_columns(np.ascontiguousarray(np.asarray(x, dtype=float).T), gidx)
 
-    def add_columns(self, X: np.ndarray, gidx: np.ndarray) -> None:
-        """Finite readings given as columns X (3, k), with their row numbers in the whole recording."""
+    def add_columns(self, X: np.ndarray, gidx: np.ndarray, directions: np.ndarray | None = None,
+                    norms: np.ndarray | None = None) -> None:
+        """Finite readings given as columns X (3, k), with their row numbers in the whole recording;
+        ``directions`` (3, k): ``W^T (X - centre)`` when the caller has it (and ``norms``, its lengths)."""
         if not X.shape[1]:
             return
-        cells = fine_cells(self.W.T @ (X - self.centre[:, None]), columns=True)
+        V = self.W.T @ (X - self.centre[:, None]) if directions is None else directions
+        cells = fine_cells(V, columns=True, norms=norms)
         keys = self.rng.random(X.shape[1])
         # a reading whose key is not below the largest kept in its (full) cell cannot enter: drop it
         # before sorting (the same result, and most readings of a long recording go here)
@@ -218,19 +221,23 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
             X = np.ascontiguousarray(x.T)  # columns: every step below runs over contiguous rows
             every = bool(ok.all())
             keep = ok.copy()
+            shared = {}  # the screen's directions are the spread sample's (same centre and matrix)
             if sc is not None:
-                keep[ok] = sc.keeps_columns(X if every else X[:, ok])
+                keep[ok] = sc.keeps_columns(X if every else X[:, ok], shared if every else None)
             n_keep = int(np.count_nonzero(keep))
+            e, norm = shared.get("e"), shared.get("norm")
             if n_keep < len(x):
                 gone = np.flatnonzero(ok & ~keep)
                 n_rejected += len(gone)
                 if len(rejected) < MAX_REJECTED_ROWS:
                     rejected.extend((gone + seen)[:MAX_REJECTED_ROWS - len(rejected)].tolist())
                 X = X[:, keep]
+                if e is not None:
+                    e, norm = e[:, keep], norm[keep]
             n_dropped += len(x) - int(np.count_nonzero(ok))
             acc.add_columns(X)
             if res is not None:
-                res.add_columns(X, (np.flatnonzero(keep) if n_keep < len(x) else np.arange(len(x))) + seen)
+                res.add_columns(X, (np.flatnonzero(keep) if n_keep < len(x) else np.arange(len(x))) + seen, e, norm)
             seen += len(x)
         acc.n_dropped = n_dropped
     c, s, Sn = acc.normalisation()

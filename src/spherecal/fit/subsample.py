@@ -17,12 +17,13 @@ from ..geometry import colnorm
 N_FINE = 400  # cells of fine_cells at its default size
 
 
-def fine_cells(directions: np.ndarray, bands: int = 20, sectors: int = 20, *, columns: bool = False) -> np.ndarray:
+def fine_cells(directions: np.ndarray, bands: int = 20, sectors: int = 20, *, columns: bool = False,
+               norms: np.ndarray | None = None) -> np.ndarray:
     """Cell of each direction on the ``bands x sectors`` grid; ``directions`` (n, 3), or (3, n)
-    with ``columns`` (the faster layout)."""
+    with ``columns`` (the faster layout); ``norms``: their lengths, when the caller has them."""
     V = np.asarray(directions, dtype=float)
     V = V if columns else V.T
-    nrm = np.maximum(colnorm(V), 1e-300)
+    nrm = np.maximum(colnorm(V) if norms is None else norms, 1e-300)
     z = np.clip(V[2] / nrm, -1.0, 1.0)
     band = np.minimum(((1.0 - z) / 2.0 * bands).astype(int), bands - 1)
     lon = np.mod(np.arctan2(V[1], V[0]), 2 * np.pi)
