@@ -425,7 +425,9 @@ def _prior_value(theta, d, model, prior) -> float:
 def _objective(theta, X, model, loss, sigma, prior):
     """Objective of eq. (3) and the :func:`_surface` quantities, readings as columns X (d, n)."""
     surface = _surface(theta, X, model)
-    return float(np.sum(rho(surface[0] / sigma, loss))) + _prior_value(theta, len(X), model, prior), surface
+    t = surface[0] / sigma
+    data = 0.5 * float(t @ t) if loss == "linear" else float(np.sum(rho(t, loss)))
+    return data + _prior_value(theta, len(X), model, prior), surface
 
 
 def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15):
@@ -445,16 +447,16 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is returned)
         r = surface[0]
         J = _jacobian_of(surface, model)
-        w = weights(r / sigma, loss)
         q, Jq = prior_residuals(theta, d, model, prior)
-        Jw = J * w
+        Jw = J if loss == "linear" else J * weights(r / sigma, loss)
         A = Jw @ J.T / s2 + Jq.T @ Jq
         g = Jw @ r / s2 + Jq.T @ q
         damp = np.maximum(np.diag(A), 1e-12)
+        diag = slice(None, None, len(A) + 1)
         improved = False
         for _ in range(30):
             H = A.copy()
-            H[np.diag_indices_from(H)] += lam * damp
+            H.flat[diag] += lam * damp
             try:
                 step = -np.linalg.solve(H, g)
             except np.linalg.LinAlgError:

@@ -75,14 +75,14 @@ def predictions(theta: np.ndarray, model: str, d: int, cov: np.ndarray) -> dict:
     e = U @ np.linalg.inv(M).T  # x - b for points on the fitted surface
     xk = e + theta[:d]
     _, J = norm_jacobian(theta, xk, model)
-    var_norm = np.einsum("ij,jk,ik->i", J, cov, J)
+    var_norm = np.einsum("ij,ij->i", J @ cov, J)
     H = np.empty((len(U), d, len(theta)))
     H[:, :, :d] = -M
     for p, Ep in enumerate(E):
         H[:, :, d + p] = e @ Ep.T
     Pu = np.eye(d)[None] - U[:, :, None] * U[:, None, :]
     PH = Pu @ H
-    var_dir = np.einsum("kij,jl,kil->k", PH, cov, PH)
+    var_dir = np.einsum("kij,kij->k", PH @ cov, PH)
     var_norm = np.maximum(var_norm, 0)
     var_dir = np.maximum(var_dir, 0)
     direction = float(np.sqrt(var_dir.mean()))
