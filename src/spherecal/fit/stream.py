@@ -1,6 +1,9 @@
 """Streaming fit: memory that does not grow with the recording.
 
-Two passes over a re-readable source of (k, 3) blocks (a file reader, say):
+Two passes over a re-readable source of (k, 3) blocks (a file reader, say; a block may also be a
+lazy block, ``len()`` and ``rows(index)`` with every row usable, such as
+:class:`spherecal.io.text.LazyBlock`: the random sample of pass 1 then parses only the rows it
+takes, a few thousand of millions):
 
 1. keep a uniform random sample of at most 4000 readings (bottom-k of random keys) and, without
    the robust method, accumulate the moments right away;
@@ -163,17 +166,27 @@ class UniformSample:
         self.keys = np.zeros(0)
         self.rows = np.zeros((0, 3))
 
-    def add(self, block: np.ndarray) -> None:
-        x = np.asarray(block, dtype=float)
-        ok = usable_rows(x)
-        if not ok.all():
-            x = x[ok]
-        if not len(x):
+    def add(self, block) -> None:
+        """A block: a (k, 3) array, or a lazy block (``len()`` and ``rows(index)``, every row usable)
+        of which only the rows that enter are parsed; the sample is the same either way."""
+        lazy = hasattr(block, "rows") and not isinstance(block, np.ndarray)
+        if lazy:
+            n = len(block)
+        else:
+            x = np.asarray(block, dtype=float)
+            ok = usable_rows(x)
+            if not ok.all():
+                x = x[ok]
+            n = len(x)
+        if not n:
             return
-        k = self.rng.random(len(x))
+        k = self.rng.random(n)
         if len(self.keys) >= self.capacity:  # only keys below the largest kept can enter
             enter = k < self.keys.max()
-            k, x = k[enter], x[enter]
+            k = k[enter]
+            x = block.rows(np.flatnonzero(enter)) if lazy else x[enter]
+        elif lazy:
+            x = np.asarray(block, dtype=float)
         K = np.concatenate([self.keys, k])
         R = np.concatenate([self.rows, x])
         if len(K) > self.capacity:

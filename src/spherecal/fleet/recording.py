@@ -25,6 +25,7 @@ options (``field``, ``model``, ``method``, ``prior``, ``checks``, ``units``, ``s
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Callable, Mapping
@@ -194,11 +195,15 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
     if big:
         sensor, decided, extra = _decide(s, s.sensor, s.units)
         make_blocks, names = io.stream(path, columns=s.columns, sensor=sensor, format=fmt, axes=s.axes,
-                                       progress=progress)
+                                       progress=progress, lazy=True)
         make_blocks = checked_blocks(make_blocks, path)
         meta = {"source": {"path": path, "name": Path(path).name, "columns": names,
-                           "sha256": io.sha256(path), "streamed": True}, **extra}
-        return axes_mod.fold(fit_stream(make_blocks, fit_options(s, **decided), metadata=meta), s.axes)
+                           "sha256": None, "streamed": True}, **extra}
+        with ThreadPoolExecutor(max_workers=1) as pool:  # hashing releases the GIL: it runs beside the passes
+            digest = pool.submit(io.sha256, path)
+            cal = fit_stream(make_blocks, fit_options(s, **decided), metadata=meta)
+            source = dict(cal.metadata["source"], sha256=digest.result())
+        return axes_mod.fold(cal.replace(metadata={**cal.metadata, "source": source}), s.axes)
     rec = read_file(path, s, axes=s.axes, progress=progress, on_notes=on_notes)
 
     def gyro_reader():

@@ -504,13 +504,17 @@ def find_columns(path: str | Path, kind: str) -> str | None:
 
 def stream(path: str | Path, *, columns: str | list | None = None, sensor: str | None = None,
            format: str | None = None, axes: str | None = None, progress: text.ProgressCallback | None = None,
-           **kw) -> tuple:
+           lazy: bool = False, **kw) -> tuple:
     """A re-readable source of blocks for a file too large to hold.
 
     Parameters
     ----------
     path, columns, sensor, format, axes, progress
         As for :func:`read` (``progress`` is called on every pass over a text file).
+    lazy : bool
+        A plain text block may come as a :class:`spherecal.io.text.LazyBlock` (parsed when its rows
+        are asked for: ``numpy.asarray(block)``); for :func:`spherecal.fit.stream.fit_stream`,
+        whose first pass takes a few thousand random rows. Not with ``axes``.
     **kw
         ``topic`` and ``instance`` for the formats read whole (logs).
 
@@ -530,7 +534,7 @@ def stream(path: str | Path, *, columns: str | list | None = None, sensor: str |
         check_format(path, format)
     fmt = format or detect_format(path)
     if fmt == "text":
-        info, cols, gen = text.iter_xyz(path, columns, sensor, progress=progress)
+        info, cols, gen = text.iter_xyz(path, columns, sensor, progress=progress, lazy=lazy and axes is None)
         names = [info.header[i] for i in cols] if info.header else [str(i) for i in cols]
     elif fmt == "parquet":
         pf, names, _ = _parquet_columns(path, columns, sensor)

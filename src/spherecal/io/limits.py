@@ -62,6 +62,11 @@ def checked_blocks(make_blocks, where: str):
     def gen():
         typ = []
         for b in make_blocks():
+            if getattr(b, "materialised", True) is False:  # a lazy block (its readings are below 1e99 by
+                yield b                                      # construction): judged once a pass parses it
+                if b.materialised:
+                    typ.append(_typical(np.asarray(b)))
+                continue
             m = _typical(b)
             if m > READING_MAX:
                 _check_typical(m, where)

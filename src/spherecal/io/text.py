@@ -424,9 +424,76 @@ def _parse_block(block: bytes, info: TableInfo, first_line: int, fast: bool = Fa
 
 ProgressCallback = Callable[[int, int], None]  # progress(bytes read so far, file size)
 
+_PLAIN_LINE_BYTES = 100  # a plain block's lines are shorter: every number is below 1e99 in magnitude
 
-def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: ProgressCallback | None = None
-                ) -> Iterator[np.ndarray]:
+
+class LazyBlock:
+    """A block of a streamed text file whose rows are parsed when asked for.
+
+    Made only for a *plain* block: every line holds digits, signs, points and the delimiter (no
+    exponent, ``nan``, comment or blank line) and is shorter than 100 bytes, so every row it holds
+    is a row of finite numbers below 1e99 in magnitude: usable by the fit (within its +-1e100) before
+    it is parsed. ``len()`` is the number of rows; :meth:`rows` parses only the rows asked for (a
+    random sample takes a few thousand of a file's millions); ``numpy.asarray`` parses all of them
+    (once: the array is kept). A malformed line is reported as the parsed block reports it, with
+    its line number, when a pass parses the block.
+    """
+
+    def __init__(self, block: bytes, info: TableInfo, first_line: int, fast: bool, columns, line_ends: np.ndarray):
+        self._block, self._info, self._first, self._fast = block, info, first_line, fast
+        self._columns = list(columns)
+        self._ends = line_ends
+        self._array: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, block: bytes, info: TableInfo, first_line: int, fast: bool, columns) -> "LazyBlock | None":
+        """The lazy form of a plain block, or None when the block is not plain."""
+        delim = info.delimiter
+        if delim is None or len(delim) != 1 or not block.endswith(b"\n"):
+            return None
+        if block.translate(None, b"0123456789+-.\r\n" + delim.encode()):
+            return None  # some other byte: parse it now, the general way
+        ends = np.flatnonzero(np.frombuffer(block, dtype=np.uint8) == 10)
+        widths = np.diff(ends, prepend=-1)  # line lengths + 1
+        if widths.min() <= 1 or widths.max() > _PLAIN_LINE_BYTES or block[0:1] in (b"\r", b"\n"):
+            return None  # a blank line (not a row) or a line long enough for a huge number
+        return cls(block, info, first_line, fast, columns, ends)
+
+    @property
+    def materialised(self) -> bool:
+        """True once every row has been parsed."""
+        return self._array is not None
+
+    def __len__(self) -> int:
+        return len(self._ends)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        if self._array is None:
+            arr = _parse_block(self._block, self._info, self._first, self._fast)
+            self._array = np.ascontiguousarray(arr[:, self._columns])
+        return self._array if dtype is None else self._array.astype(dtype, copy=False)
+
+    def rows(self, index) -> np.ndarray:
+        """The rows at ``index`` (0-based, increasing), parsed: (k, columns) floats."""
+        index = np.asarray(index, dtype=np.intp)
+        if self._array is not None or len(index) > len(self) // 8:
+            return np.asarray(self)[index]
+        if not len(index):
+            return np.zeros((0, len(self._columns)))
+        starts = np.concatenate([[0], self._ends[:-1] + 1])
+        blk = self._block
+        part = b"".join([blk[a:b] for a, b in zip(starts[index].tolist(), (self._ends[index] + 1).tolist())])
+        try:
+            arr = _parse_block(part, self._info, self._first)
+        except InputError:
+            arr = None
+        if arr is None or len(arr) != len(index):  # a bad line among them: the whole block names it
+            return np.asarray(self)[index]
+        return np.ascontiguousarray(arr[:, self._columns])
+
+
+def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: ProgressCallback | None = None,
+                lazy_columns=None) -> Iterator[np.ndarray]:
     """Yield (k, n_columns) float arrays of consecutive data rows.
 
     Parameters
@@ -438,11 +505,15 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
     progress : callable, optional
         Called as ``progress(bytes read so far, file size)`` after each block is read (the command
         line draws a progress bar with it; the library itself never draws anything).
+    lazy_columns : list of int, optional
+        Yield a plain block as a :class:`LazyBlock` of these columns (parsed when its rows are
+        asked for) instead of parsing it now.
 
     Yields
     ------
-    numpy.ndarray
-        The rows of one block, shape (k, ``info.n_columns``).
+    numpy.ndarray or LazyBlock
+        The rows of one block, shape (k, ``info.n_columns``) (a :class:`LazyBlock` of
+        ``lazy_columns`` when asked for and the block is plain).
 
     Raises
     ------
@@ -467,7 +538,8 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
             block, tail = chunk[:cut + 1], chunk[cut + 1:]
             if progress is not None:
                 progress(fh.tell(), total)
-            arr = _parse_block(block, info, line_no, fast)
+            lazy = LazyBlock.of(block, info, line_no, fast, lazy_columns) if lazy_columns is not None else None
+            arr = lazy if lazy is not None else _parse_block(block, info, line_no, fast)
             line_no += block.count(b"\n")
             if len(arr):
                 yield arr
@@ -539,7 +611,7 @@ def read_text(path: str | Path, columns: str | list | None = None, sensor: str |
 
 
 def iter_xyz(path: str | Path, columns: str | list | None = None, sensor: str | None = None,
-             block_bytes: int = _BLOCK_BYTES, progress: ProgressCallback | None = None) -> tuple:
+             block_bytes: int = _BLOCK_BYTES, progress: ProgressCallback | None = None, lazy: bool = False) -> tuple:
     """The x, y, z blocks of a very large text file, for streaming.
 
     Parameters
@@ -550,6 +622,9 @@ def iter_xyz(path: str | Path, columns: str | list | None = None, sensor: str | 
         Bytes read at a time.
     progress : callable, optional
         As in :func:`iter_blocks` (called on every pass).
+    lazy : bool
+        Plain blocks come as :class:`LazyBlock` objects (for a consumer that needs only some rows
+        of a pass: :func:`spherecal.fit.stream.fit_stream`'s random sample).
 
     Returns
     -------
@@ -566,8 +641,8 @@ def iter_xyz(path: str | Path, columns: str | list | None = None, sensor: str | 
     cols = resolve_columns(info, columns, sensor)
 
     def gen():
-        for arr in iter_blocks(info, block_bytes, progress):
-            yield np.ascontiguousarray(arr[:, cols])
+        for arr in iter_blocks(info, block_bytes, progress, lazy_columns=cols if lazy else None):
+            yield arr if isinstance(arr, LazyBlock) else np.ascontiguousarray(arr[:, cols])
 
     return info, cols, gen
 
