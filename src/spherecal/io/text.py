@@ -329,15 +329,23 @@ def _parse_decimal(block: bytes, info: TableInfo) -> np.ndarray | None:
     delim = info.delimiter
     if delim is None or len(delim) != 1 or not block:
         return None
+    dcode = ord(delim)
+    if dcode in _FAST_CODES or dcode > 127 or dcode in (0, 13):
+        return None  # the delimiter must be one ASCII byte that is not part of a number or a line end
     ncol = info.n_columns
     b = np.frombuffer(block, dtype=np.uint8)
     if b"\r" in block:
+        # A CR is a line end only before a LF (CRLF) or as the block's last byte, as loadtxt reads it;
+        # dropping any other CR would join two lines into one row ("4,5\r6,7\n" read as 4, 56, 7)
+        cr = np.flatnonzero(b == 13)
+        cr = cr[cr < len(b) - 1]
+        if len(cr) and (b[cr + 1] != 10).any():
+            return None
         b = b[b != 13]
+        if not len(b):
+            return None
     if b[-1] != 10:
         b = np.append(b, np.uint8(10))
-    dcode = ord(delim)
-    if dcode in _FAST_CODES:
-        return None
     seps = np.flatnonzero((b == dcode) | (b == 10))
     if len(seps) == 0 or len(seps) % ncol:
         return None
