@@ -31,6 +31,15 @@ def colnorm(Y: np.ndarray) -> np.ndarray:
     return np.sqrt(s, out=s)
 
 
+def longitude(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """atan2(y, x) in [0, 2 pi): the values of ``numpy.mod(numpy.arctan2(y, x), 2 pi)`` (a negative
+    zero stays negative), without numpy's floored modulo (several times the cost of the arctangent)."""
+    lon = np.arctan2(y, x)
+    neg = lon < 0
+    lon[neg] += 2 * np.pi
+    return lon
+
+
 def skew(w) -> np.ndarray:
     """The skew-symmetric matrix [w]x with [w]x v = w x v.
 

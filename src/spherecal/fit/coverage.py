@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import rownorm
+from ..geometry import longitude, rownorm
 from ..quality import EmptyRegion
 
 BAND_CELLS = (1, 15, 34, 34, 15, 1)
@@ -50,7 +50,7 @@ def cell_index(directions: np.ndarray, norms: np.ndarray | None = None) -> np.nd
         below += z > edge
     band = len(BAND_CELLS) - below
     band = np.clip(band, 0, len(BAND_CELLS) - 1)
-    lon = np.mod(np.arctan2(v[:, 1], v[:, 0]), 2 * np.pi)
+    lon = longitude(v[:, 0], v[:, 1])
     k = np.asarray(BAND_CELLS)[band]
     sector = np.minimum((lon / (2 * np.pi) * k).astype(int), k - 1)
     return _BAND_OFFSETS[band] + sector

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import colnorm
+from ..geometry import colnorm, longitude
 
 
 N_FINE = 400  # cells of fine_cells at its default size
@@ -26,7 +26,7 @@ def fine_cells(directions: np.ndarray, bands: int = 20, sectors: int = 20, *, co
     nrm = np.maximum(colnorm(V) if norms is None else norms, 1e-300)
     z = np.clip(V[2] / nrm, -1.0, 1.0)
     band = np.minimum(((1.0 - z) / 2.0 * bands).astype(int), bands - 1)
-    lon = np.mod(np.arctan2(V[1], V[0]), 2 * np.pi)
+    lon = longitude(V[0], V[1])
     sector = np.minimum((lon / (2 * np.pi) * sectors).astype(int), sectors - 1)
     return (band * sectors + sector).astype(np.int16)
 

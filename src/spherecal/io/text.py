@@ -461,6 +461,8 @@ class LazyBlock:
             return None
         if block.translate(None, b"0123456789+-.\r\n" + delim.encode()):
             return None  # some other byte: parse it now, the general way
+        if b"\r" in block and block.count(b"\r") != block.count(b"\r\n"):
+            return None  # a carriage return inside a line
         ends = np.flatnonzero(np.frombuffer(block, dtype=np.uint8) == 10)
         widths = np.diff(ends, prepend=-1)  # line lengths + 1
         if widths.min() <= 1 or widths.max() > _PLAIN_LINE_BYTES or block[0:1] in (b"\r", b"\n"):
