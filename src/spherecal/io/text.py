@@ -85,12 +85,17 @@ def sniff(path) -> TableInfo:
     stripped = [ln.strip() for ln in lines]
     best = None
     for delim in _DELIMS:
-        toks = [_split(s, delim) if s and not s.startswith("#") else None for s in stripped]
-        # first run of >= _MIN_RUN consecutive numeric lines with the same width >= 3
+        # first run of >= _MIN_RUN consecutive numeric lines with the same width >= 3 (lines are split
+        # as the search reaches them: it usually stops within the first few)
+        toks = [None if not s or s.startswith("#") else False for s in stripped]  # False: not split yet
         run_start, width, run = None, None, 0
         for i, t in enumerate(toks):
+            if best is not None and (run_start if run else i) > best[0]:
+                break  # a run starting after the best one found cannot win
             if t is None:
                 continue
+            if t is False:
+                t = toks[i] = _split(stripped[i], delim)
             if len(t) >= 3 and _numeric(t) and (width is None or len(t) == width):
                 if run == 0:
                     run_start, width = i, len(t)
