@@ -128,9 +128,18 @@ class SpreadReservoir:
         ``directions`` (3, k): ``W^T (X - centre)`` when the caller has it (and ``norms``, its lengths)."""
         if not X.shape[1]:
             return
+        keys = self.rng.random(X.shape[1])
+        top = float(self.limit.max())
+        if np.isfinite(top):  # every cell is full: a key not below the largest limit enters none, so
+            cand = np.flatnonzero(keys < top)  # only the others need their cell (most of a long recording)
+            X, keys, gidx = X[:, cand], keys[cand], gidx[cand]
+            if directions is not None:
+                directions = directions[:, cand]
+                norms = None if norms is None else norms[cand]
+            if not len(cand):
+                return
         V = self.W.T @ (X - self.centre[:, None]) if directions is None else directions
         cells = fine_cells(V, columns=True, norms=norms)
-        keys = self.rng.random(X.shape[1])
         # a reading whose key is not below the largest kept in its (full) cell cannot enter: drop it
         # before sorting (the same result, and most readings of a long recording go here)
         enter = keys < self.limit[cells]
