@@ -65,14 +65,16 @@ def test_rows_are_the_parsed_rows(tmp_path, counts):
     assert start == len(ref)
 
 
-def test_blocks_that_are_not_plain_are_parsed_at_once(tmp_path):
+def test_blocks_that_are_not_plain_are_parsed_when_asked(tmp_path):
     lines = ["1,2,3"] * 50 + ["# a comment", "nan,1,2", "1e3,2,3", "", "4,5,6"] + ["7,8,9"] * 50
     p = tmp_path / "m.csv"
     p.write_text("mx,my,mz\n" + "\n".join(lines) + "\n")
     info, cols, gen = text.iter_xyz(p, block_bytes=64, lazy=True)
     blocks = list(gen())
-    assert any(isinstance(b, text.LazyBlock) for b in blocks)
-    assert any(isinstance(b, np.ndarray) for b in blocks)
+    plain = [b.all_usable for b in blocks]
+    assert any(plain) and not all(plain)
+    odd = blocks[plain.index(False)]
+    assert len(odd) == len(np.asarray(odd)) and odd.materialised  # its length needs its rows
     got = np.concatenate([np.asarray(b) for b in blocks])
     ref = np.concatenate([np.asarray(b) for b in text.iter_xyz(p, block_bytes=64)[2]()])
     assert np.array_equal(got, ref, equal_nan=True)

@@ -1,7 +1,7 @@
 """Streaming fit: memory that does not grow with the recording.
 
 Two passes over a re-readable source of (k, 3) blocks (a file reader, say; a block may also be a
-lazy block, ``len()`` and ``rows(index)`` with every row usable, such as
+lazy block, ``all_usable`` True, ``len()`` and ``rows(index)``, such as
 :class:`spherecal.io.text.LazyBlock`: the random sample of pass 1 then parses only the rows it
 takes, a few thousand of millions):
 
@@ -176,9 +176,9 @@ class UniformSample:
         self.rows = np.zeros((0, 3))
 
     def add(self, block) -> None:
-        """A block: a (k, 3) array, or a lazy block (``len()`` and ``rows(index)``, every row usable)
-        of which only the rows that enter are parsed; the sample is the same either way."""
-        lazy = hasattr(block, "rows") and not isinstance(block, np.ndarray)
+        """A block: a (k, 3) array, or a lazy block (``all_usable`` True, ``len()`` and
+        ``rows(index)``) of which only the rows that enter are parsed; the sample is the same."""
+        lazy = getattr(block, "all_usable", False) is True
         if lazy:
             n = len(block)
         else:

@@ -19,12 +19,19 @@ READING_MAX = 1e100
 READING_MIN = 1e-90
 
 
+TYPICAL_ROWS = 4096  # the typical reading of a larger array is the median over this many evenly spaced rows
+
+
 def _typical(x) -> float:
-    """Median over the rows of their largest finite |component| (0 when there is none)."""
+    """Median over the rows of their largest finite |component| (0 when there is none); over
+    :data:`TYPICAL_ROWS` evenly spaced rows of a larger array (the rule judges the unit within a
+    factor of 1e90: a sample's median does that as well as all of them)."""
     x = np.asarray(x, dtype=float)
     if x.size == 0:
         return 0.0
     x = x.reshape(len(x), -1)
+    if len(x) > TYPICAL_ROWS:
+        x = x[::len(x) // TYPICAL_ROWS]
     if np.isfinite(x).all():  # the common case: the largest |component| column by column
         rows = np.abs(x[:, 0])
         for j in range(1, x.shape[1]):
@@ -62,8 +69,8 @@ def checked_blocks(make_blocks, where: str):
     def gen():
         typ = []
         for b in make_blocks():
-            if getattr(b, "materialised", True) is False:  # a lazy block (its readings are below 1e99 by
-                yield b                                      # construction): judged once a pass parses it
+            if getattr(b, "materialised", True) is False:  # a lazy block: judged once a pass parses it
+                yield b
                 if b.materialised:
                     typ.append(_typical(np.asarray(b)))
                 continue

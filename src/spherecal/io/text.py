@@ -320,6 +320,7 @@ def _parse_arrow(block: bytes, info: TableInfo) -> np.ndarray | None:
 
 
 _FAST_CODES = frozenset(b"0123456789-+.\n")  # bytes of a number or a line end (not delimiters)
+_NUMBER_BYTES = b"0123456789-+.\r\n"  # with the delimiter, the only bytes of a fast block
 _MAX_TOKEN = 16  # bytes of one number on the fast path: at most 15 digits, exact as int64 and float64
 
 
@@ -338,6 +339,8 @@ def _parse_decimal(block: bytes, info: TableInfo) -> np.ndarray | None:
     if dcode in _FAST_CODES or dcode > 127 or dcode in (0, 13):
         return None  # the delimiter must be one ASCII byte that is not part of a number or a line end
     ncol = info.n_columns
+    if block.translate(None, _NUMBER_BYTES + delim.encode()):
+        return None  # a byte that is not a digit, sign, point, delimiter or line end
     b = np.frombuffer(block, dtype=np.uint8)
     if b"\r" in block:
         # A CR is a line end only before a LF (CRLF) or as the block's last byte, as loadtxt reads it;
@@ -351,7 +354,13 @@ def _parse_decimal(block: bytes, info: TableInfo) -> np.ndarray | None:
             return None
     if b[-1] != 10:
         b = np.append(b, np.uint8(10))
-    seps = np.flatnonzero((b == dcode) | (b == 10))
+    plus = b"+" in block
+    if dcode == 44 and not plus:  # "," : the only bytes below "-" are then the delimiter and the line end
+        seps = np.flatnonzero(b < 45)
+    elif dcode == 9:  # tab: the only bytes below 11
+        seps = np.flatnonzero(b < 11)
+    else:
+        seps = np.flatnonzero((b == dcode) | (b == 10))
     if len(seps) == 0 or len(seps) % ncol:
         return None
     kinds = b[seps].reshape(-1, ncol)
@@ -363,18 +372,21 @@ def _parse_decimal(block: bytes, info: TableInfo) -> np.ndarray | None:
     width = seps - starts
     if width.min() < 1 or width.max() > _MAX_TOKEN:
         return None  # an empty field or a number too long to be exact
-    digit = (b >= 48) & (b <= 57)
-    signs = np.flatnonzero((b == 45) | (b == 43))
-    if len(signs):  # a sign opens its field and is followed by a digit or a point and a digit
-        after = b[signs + 1]
-        if (signs > 0).any() and not np.isin(b[signs[signs > 0] - 1], (dcode, 10)).all():
+    def digit(at):  # the bytes at these positions are digits
+        v = b[at]
+        return (v >= 48) & (v <= 57)
+
+    # numpy's parser refuses a sign that is not at the start of a number ("1-2", "--1", "1.-2" once
+    # the point is gone) but reads a lone "-" or "+" as 0: a field of one sign, or of a sign and a
+    # point, must not reach it (only fields of one or two bytes can be such)
+    short = np.flatnonzero(width <= 2)
+    if len(short):
+        first = b[starts[short]]
+        signed = (first == 45) | (first == 43)
+        if (signed & ((width[short] == 1) | (b[np.minimum(starts[short] + 1, len(b) - 1)] == 46))).any():
             return None
-        if not (digit[signs + 1] | ((after == 46) & digit[np.minimum(signs + 2, len(b) - 1)])).all():
-            return None
-    dots = np.flatnonzero(b == 46)
-    if np.count_nonzero(digit) + len(seps) + len(signs) + len(dots) != len(b):
-        return None  # a byte that is not a digit, sign, point, delimiter or line end
-    if len(dots) and not (digit[np.maximum(dots - 1, 0)] & (dots > 0) | digit[dots + 1]).all():
+    dots = np.flatnonzero(b == 46) if b"." in block else np.zeros(0, dtype=np.intp)
+    if len(dots) and not ((digit(np.maximum(dots - 1, 0)) & (dots > 0)) | digit(dots + 1)).all():
         return None  # a point with no digit beside it
     scale = None
     if len(dots):
@@ -392,7 +404,8 @@ def _parse_decimal(block: bytes, info: TableInfo) -> np.ndarray | None:
     b_signed = b
     if scale is not None:
         b = b[b != 46]
-    text = b.tobytes().replace(b"\n", delim.encode()).decode("ascii")
+    raw = block if (scale is None and len(b) == len(block)) else b.tobytes()  # no CR or point taken out
+    text = raw.replace(b"\n", delim.encode()).decode("ascii")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error")
@@ -443,36 +456,44 @@ _PLAIN_LINE_BYTES = 100  # a plain block's lines are shorter: every number is be
 class LazyBlock:
     """A block of a streamed text file whose rows are parsed when asked for.
 
-    Made only for a *plain* block: every line holds digits, signs, points and the delimiter (no
-    exponent, ``nan``, comment or blank line) and is shorter than 100 bytes, so every row it holds
-    is a row of finite numbers below 1e99 in magnitude: usable by the fit (within its +-1e100) before
-    it is parsed. ``len()`` is the number of rows; :meth:`rows` parses only the rows asked for (a
-    random sample takes a few thousand of a file's millions); ``numpy.asarray`` parses all of them
-    (once: the array is kept). A malformed line is reported as the parsed block reports it, with
-    its line number, when a pass parses the block.
+    ``numpy.asarray(block)`` parses every row (once: the array is kept). A *plain* block
+    (:attr:`all_usable`: every line holds only digits, signs, points and the delimiter, no exponent,
+    ``nan``, comment or blank line, and is shorter than 100 bytes) holds only rows of finite numbers
+    below 1e99 in magnitude, usable by the fit (within its +-1e100) before they are parsed: for it
+    ``len()`` is known from the line ends and :meth:`rows` parses only the rows asked for (a random
+    sample takes a few thousand of a file's millions). A block that is not plain is parsed when its
+    length or rows are asked for. A malformed line is reported as the parsed block reports it, with
+    its line number.
     """
 
-    def __init__(self, block: bytes, info: TableInfo, first_line: int, fast: bool, columns, line_ends: np.ndarray):
+    def __init__(self, block: bytes, info: TableInfo, first_line: int, fast: bool, columns):
         self._block, self._info, self._first, self._fast = block, info, first_line, fast
         self._columns = list(columns)
-        self._ends = line_ends
+        self._ends: np.ndarray | None = None
+        self._plain: bool | None = None
         self._array: np.ndarray | None = None
 
-    @classmethod
-    def of(cls, block: bytes, info: TableInfo, first_line: int, fast: bool, columns) -> "LazyBlock | None":
-        """The lazy form of a plain block, or None when the block is not plain."""
-        delim = info.delimiter
-        if delim is None or len(delim) != 1 or not block.endswith(b"\n"):
-            return None
+    @property
+    def all_usable(self) -> bool:
+        """True for a plain block (see the class docstring); checked once, when first asked."""
+        if self._plain is None:
+            self._plain = self._check()
+        return self._plain
+
+    def _check(self) -> bool:
+        block, delim = self._block, self._info.delimiter
+        if delim is None or len(delim) != 1 or not block.endswith(b"\n") or block[0:1] in (b"\r", b"\n"):
+            return False
         if block.translate(None, b"0123456789+-.\r\n" + delim.encode()):
-            return None  # some other byte: parse it now, the general way
+            return False  # some other byte
         if b"\r" in block and block.count(b"\r") != block.count(b"\r\n"):
-            return None  # a carriage return inside a line
+            return False  # a carriage return inside a line
         ends = np.flatnonzero(np.frombuffer(block, dtype=np.uint8) == 10)
         widths = np.diff(ends, prepend=-1)  # line lengths + 1
-        if widths.min() <= 1 or widths.max() > _PLAIN_LINE_BYTES or block[0:1] in (b"\r", b"\n"):
-            return None  # a blank line (not a row) or a line long enough for a huge number
-        return cls(block, info, first_line, fast, columns, ends)
+        if widths.min() <= 1 or widths.max() > _PLAIN_LINE_BYTES:
+            return False  # a blank line (not a row) or a line long enough for a huge number
+        self._ends = ends
+        return True
 
     @property
     def materialised(self) -> bool:
@@ -480,7 +501,9 @@ class LazyBlock:
         return self._array is not None
 
     def __len__(self) -> int:
-        return len(self._ends)
+        if self._array is None and self.all_usable:
+            return len(self._ends)
+        return len(np.asarray(self))
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         if self._array is None:
@@ -491,7 +514,7 @@ class LazyBlock:
     def rows(self, index) -> np.ndarray:
         """The rows at ``index`` (0-based, increasing), parsed: (k, columns) floats."""
         index = np.asarray(index, dtype=np.intp)
-        if self._array is not None or len(index) > len(self) // 8:
+        if self._array is not None or not self.all_usable or len(index) > len(self) // 8:
             return np.asarray(self)[index]
         if not len(index):
             return np.zeros((0, len(self._columns)))
@@ -521,14 +544,14 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
         Called as ``progress(bytes read so far, file size)`` after each block is read (the command
         line draws a progress bar with it; the library itself never draws anything).
     lazy_columns : list of int, optional
-        Yield a plain block as a :class:`LazyBlock` of these columns (parsed when its rows are
-        asked for) instead of parsing it now.
+        Yield each block as a :class:`LazyBlock` of these columns (parsed when its rows are asked
+        for) instead of parsing it now (a file with a one-character delimiter).
 
     Yields
     ------
     numpy.ndarray or LazyBlock
         The rows of one block, shape (k, ``info.n_columns``) (a :class:`LazyBlock` of
-        ``lazy_columns`` when asked for and the block is plain).
+        ``lazy_columns`` when asked for).
 
     Raises
     ------
@@ -553,8 +576,8 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
             block, tail = chunk[:cut + 1], chunk[cut + 1:]
             if progress is not None:
                 progress(fh.tell(), total)
-            lazy = LazyBlock.of(block, info, line_no, fast, lazy_columns) if lazy_columns is not None else None
-            arr = lazy if lazy is not None else _parse_block(block, info, line_no, fast)
+            lazy = lazy_columns is not None and info.delimiter is not None and len(info.delimiter) == 1
+            arr = LazyBlock(block, info, line_no, fast, lazy_columns) if lazy else _parse_block(block, info, line_no, fast)
             line_no += block.count(b"\n")
             if len(arr):
                 yield arr
@@ -638,8 +661,8 @@ def iter_xyz(path: str | Path, columns: str | list | None = None, sensor: str | 
     progress : callable, optional
         As in :func:`iter_blocks` (called on every pass).
     lazy : bool
-        Plain blocks come as :class:`LazyBlock` objects (for a consumer that needs only some rows
-        of a pass: :func:`spherecal.fit.stream.fit_stream`'s random sample).
+        Blocks come as :class:`LazyBlock` objects (for a consumer that needs only some rows of a
+        pass: :func:`spherecal.fit.stream.fit_stream`'s random sample).
 
     Returns
     -------
