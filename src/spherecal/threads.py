@@ -30,4 +30,3 @@ def single_blas_thread() -> Iterator[None]:
     ctx = _controller.limit(limits=1, user_api="blas") if _controller else nullcontext()
     with ctx:
         yield
-
