@@ -114,16 +114,15 @@ def cross_validate(xs, model, theta, inlier, robust, prior, folds, sigma) -> flo
     g_all = Jw.T @ r / sigma**2
     A_prior, g_prior = Jq.T @ Jq, Jq.T @ q
     edges = np.linspace(0, n, folds + 1).round().astype(int)
+    weighted = np.cumsum(np.concatenate([[0], w > 0]))  # readings with weight before each index
     errs = []
     for k in range(folds):
-        test = np.zeros(n, dtype=bool)
-        test[edges[k]:edges[k + 1]] = True
-        train = ~test
-        if np.count_nonzero(train & (w > 0)) <= geometric.n_params(model, d) + 2:
+        a, b = int(edges[k]), int(edges[k + 1])  # the block held out: rows a..b-1
+        if int(weighted[-1] - (weighted[b] - weighted[a])) <= geometric.n_params(model, d) + 2:
             continue
-        Jt, wt, rt = J[test], w[test], r[test]
-        A = A_all - (Jt * wt[:, None]).T @ Jt / sigma**2 + A_prior
-        g = g_all - (Jt * wt[:, None]).T @ rt / sigma**2 + g_prior
+        Jt, Jwt, rt = J[a:b], Jw[a:b], r[a:b]
+        A = A_all - Jwt.T @ Jt / sigma**2 + A_prior
+        g = g_all - Jwt.T @ rt / sigma**2 + g_prior
         try:
             step = np.linalg.solve(A, g)
         except np.linalg.LinAlgError:
@@ -132,11 +131,11 @@ def cross_validate(xs, model, theta, inlier, robust, prior, folds, sigma) -> flo
             theta_k = theta - step
         else:  # a large step: the linearisation does not hold, refit the block-less readings
             try:
-                theta_k = refine(xs[train], model, theta, robust=robust, prior=prior, sigma=sigma,
-                                 max_iter=CV_MAX_ITER).theta
+                theta_k = refine(np.concatenate([xs[:a], xs[b:]]), model, theta, robust=robust, prior=prior,
+                                 sigma=sigma, max_iter=CV_MAX_ITER).theta
             except np.linalg.LinAlgError:
                 continue
-        errs.append(norm_residuals(theta_k, xs[test & inlier], model))
+        errs.append(norm_residuals(theta_k, xs[a:b][inlier[a:b]], model))
     if not errs:
         return float("nan")
     e = np.concatenate(errs)
