@@ -95,14 +95,19 @@ def test_a_bad_line_is_reported_with_its_number(tmp_path, counts):
         fit_stream(text.iter_xyz(p, block_bytes=1 << 12, lazy=True)[2])
 
 
-def test_lazy_blocks_are_judged_by_the_pass_that_parses_them(tmp_path, counts, monkeypatch):
+def test_every_pass_judges_the_lazy_blocks_from_a_few_rows(tmp_path, counts, monkeypatch):
+    # every block counts in every pass's median, as the parsed blocks do; a block no pass parses is
+    # judged from the evenly spaced rows the typical reading takes, which are all that is parsed
     from spherecal.io import limits
 
-    p = _write(tmp_path / "c.csv", counts[:5000].tolist())
+    p = _write(tmp_path / "c.csv", np.concatenate([counts] * 3).tolist())
     monkeypatch.setattr(limits, "READING_MIN", 1e6)  # the counts (about 5000) are now "too small"
-    gen = checked_blocks(text.iter_xyz(p, block_bytes=1 << 14, lazy=True)[2], str(p))
-    first = list(gen())  # a pass that parses nothing judges nothing
-    assert first and all(isinstance(b, text.LazyBlock) for b in first)
+    gen = checked_blocks(text.iter_xyz(p, block_bytes=1 << 20, lazy=True)[2], str(p))
+    first = []
+    with pytest.raises(InputError, match="outside the range"):
+        for b in gen():
+            first.append(b)
+    assert first and all(isinstance(b, text.LazyBlock) and not b.materialised for b in first)
     with pytest.raises(InputError, match="outside the range"):
         for b in gen():
             np.asarray(b)

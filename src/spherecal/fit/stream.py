@@ -38,7 +38,7 @@ from .ladder import theta_from_ellipsoid
 from ..profiling import stage, stage_iter
 from ..threads import single_blas_thread
 from .options import FitOptions, options_from
-from .prepare import Prepared, check_spread, usable_rows
+from .prepare import MIN_SAMPLES, Prepared, check_spread, usable_rows
 from .geometric import matrix_of
 from .subsample import N_FINE, fine_cells
 
@@ -262,6 +262,13 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
                 res.add_columns(X, (np.flatnonzero(keep) if n_keep < len(x) else np.arange(len(x))) + seen, e, norm)
             seen += len(x)
         acc.n_dropped = n_dropped
+    if 0 < acc.n + n_rejected < MIN_SAMPLES:
+        # the in-memory fit's refusal (prepare.validate): without it a 5-row file streamed gave a planar
+        # "calibration" with exit 0 where the fit of the same rows read whole exits 3
+        raise InsufficientDataError(
+            f"samples: only {acc.n + n_rejected} usable readings, at least {MIN_SAMPLES} are needed (a few hundred "
+            "spread over all orientations give a good calibration): record longer while rotating the device"
+        )
     c, s, Sn = acc.normalisation()
     if not robust or res is None:
         ell = algebraic.als_li_griffiths(Sn)[0] or algebraic.li_griffiths(Sn)

@@ -32,6 +32,20 @@ def _typical(x) -> float:
     x = x.reshape(len(x), -1)
     if len(x) > TYPICAL_ROWS:
         x = x[::len(x) // TYPICAL_ROWS]
+    return _typical_rows(x)
+
+
+def _typical_lazy(block) -> float:
+    """:func:`_typical` of a lazy block that no pass has parsed, from the very rows it would use
+    (only those are parsed)."""
+    n = len(block)
+    if n <= TYPICAL_ROWS:
+        return _typical(np.asarray(block))
+    return _typical_rows(block.rows(np.arange(0, n, n // TYPICAL_ROWS)))
+
+
+def _typical_rows(x: np.ndarray) -> float:
+    """Median over all the rows of x (2-D floats) of their largest finite |component|."""
     if np.isfinite(x).all():  # the common case: the largest |component| column by column
         rows = np.abs(x[:, 0])
         for j in range(1, x.shape[1]):
@@ -64,15 +78,20 @@ def check_readings(xyz, where: str) -> None:
 def checked_blocks(make_blocks, where: str):
     """A re-readable block source checked as :func:`check_readings`: a block whose typical reading
     is above the range stops before it is used; the whole source is judged at the end of its pass
-    (the median of the blocks' typical readings)."""
+    (the median of the blocks' typical readings). A lazy block not yet parsed (plain: its readings
+    are below 1e99) is judged after its use, from the rows :func:`_typical` takes (only those are
+    parsed), so that each pass judges the very blocks the parsed source gives."""
 
     def gen():
         typ = []
         for b in make_blocks():
-            if getattr(b, "materialised", True) is False:  # a lazy block: judged once a pass parses it
+            if getattr(b, "materialised", True) is False:  # a lazy block: judged once the pass has used it
                 yield b
-                if b.materialised:
-                    typ.append(_typical(np.asarray(b)))
+                # every block counts in every pass's median, parsed or not: judging only the blocks the
+                # first pass parsed (those its sample took many rows of, or not plain) refused a file whose
+                # first blocks were tiny (1e-97, written with exponents) and the many plain ones after them
+                # ordinary, which the parsed blocks fit (tests/io/test_stream_hostile.py)
+                typ.append(_typical(np.asarray(b)) if b.materialised else _typical_lazy(b))
                 continue
             m = _typical(b)
             if m > READING_MAX:
