@@ -268,3 +268,54 @@ def test_file_changing_between_passes_cli(tmp_path, counts, monkeypatch, capsys)
     out, err = capsys.readouterr()
     assert "internal error" not in err
     assert rc == 2 and f"line {len(counts) + 2002}:" in err
+
+
+def test_tiny_plain_readings_are_refused(tmp_path, monkeypatch, capsys):
+    # fixed-point readings of about 1e-92 on lines shorter than 100 bytes: plain blocks, refused
+    rng = np.random.default_rng(4)
+    lines = []
+    for i in range(6000):
+        v = ["0", "0", "0"]
+        v[i % 3] = ("-" if i % 2 else "") + "0." + "0" * 91 + str(rng.integers(1, 10))
+        lines.append(",".join(v))
+    p = _write(tmp_path / "tp.csv", lines)
+    info, cols, gen = text.iter_xyz(p, block_bytes=1 << 12, lazy=True)
+    assert all(b.all_usable for b in gen())
+    rc, _, err = _same(p, monkeypatch=monkeypatch, capsys=capsys)
+    assert rc == 2 and "multiply them by 1e9" in err
+
+
+def test_mixed_decimals_through_pyarrow(tmp_path, counts, monkeypatch, capsys):
+    # a large file's blocks go to pyarrow's reader (numbers of varying decimals); the sample's rows
+    # are parsed by the other parsers: the same values
+    monkeypatch.setattr(text, "ARROW_MIN_BYTES", 0)
+    big = np.concatenate([counts] * 6) / 1090.0
+    p = _write(tmp_path / "md.csv", [",".join(repr(v) for v in r) for r in big.tolist()])
+    rc, cal, _ = _same(p, monkeypatch=monkeypatch, capsys=capsys, block=1 << 20)
+    assert rc == 0 and cal["quality"]["n_samples"] == len(big)
+
+
+def test_large_files_are_streamed_without_asking(tmp_path, counts, monkeypatch, capsys):
+    from spherecal import io
+
+    p = _write(tmp_path / "auto.csv", _lines(counts.tolist()))
+    rc0, asked, _ = _same(p, monkeypatch=monkeypatch, capsys=capsys)
+    monkeypatch.setattr(io, "STREAM_BYTES", 1000)
+    rc = main(["fit", str(p), "--json", "--quiet"])
+    cal = json.loads(capsys.readouterr().out)
+    assert rc == rc0 == 0 and cal["metadata"]["source"].get("streamed") is True
+    assert cal["metadata"]["source"]["sha256"] == io.sha256(p)
+    # the default blocks here are larger than the test's: the same rows, other rounding of the moments
+    assert np.allclose(cal["offset"], asked["offset"], rtol=1e-4)
+
+
+@pytest.mark.parametrize("where", [1000, 150001])
+def test_bad_line_in_a_block_the_first_pass_does_not_parse(tmp_path, counts, monkeypatch, capsys, where):
+    # blocks of ~60000 rows: the first pass parses a few thousand rows of each; a bad line among the
+    # others is found by the second pass, with the same message
+    big = np.concatenate([counts] * 10)
+    lines = _lines(big.tolist())
+    lines[where] = "12,34"
+    p = _write(tmp_path / "bb.csv", lines)
+    rc, _, err = _same(p, monkeypatch=monkeypatch, capsys=capsys, block=1 << 20)
+    assert rc == 2 and f"line {where + 2}:" in err
