@@ -168,3 +168,26 @@ def test_the_command_line_starts_without_the_heavy_libraries():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "", f"loaded at start-up: {r.stdout.strip()}"
+
+
+def test_a_command_starts_with_its_own_module_only():
+    """`spherecal fit ...` imports spherecal.cli.fit and none of the other command modules (each costs
+    imports of its own: export, simulate, report figures, logs, fleet), nor the heavy libraries;
+    `spherecal --help` lists the commands without importing any (cli.main.COMMANDS holds the names and
+    help lines)."""
+    import subprocess
+    import sys
+
+    from spherecal.cli.main import COMMANDS
+
+    modules = [f"spherecal.cli.{c.module}" for c in COMMANDS]
+    heavy = ["scipy.spatial", "matplotlib", "dask", "distributed", "pyarrow", "aiohttp"]
+    code = ("import sys, contextlib, io; from spherecal.cli.main import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()): main(sys.argv[2:])\n"
+            "print(' '.join(m for m in sys.argv[1].split(',') if m in sys.modules))")
+    for argv, allowed in ((["fit", "--help"], {"spherecal.cli.fit"}), (["--help"], set())):
+        r = subprocess.run([sys.executable, "-c", code, ",".join(modules + heavy), *argv], capture_output=True,
+                           text=True)
+        assert r.returncode == 0, r.stderr
+        loaded = set(r.stdout.split())
+        assert loaded == allowed, f"spherecal {' '.join(argv)} loaded at start-up: {sorted(loaded - allowed)}"

@@ -13,43 +13,113 @@ standard error and an exit code:
 =====  ==================================================================================
 
 A new command is a module of this package with ``add_parser`` and ``run``, listed in :data:`COMMANDS`
-(and, if any of its options takes a value starting with ``-``, a ``SIGNED_VALUE_OPTIONS`` tuple).
+with its name and its one line of ``spherecal --help`` (and, if any of its options takes a value
+starting with ``-``, a ``SIGNED_VALUE_OPTIONS`` tuple in the module).
+
+Start-up: ``spherecal CMD ...`` imports the module of CMD only (and what it needs); the other
+commands are listed from :data:`COMMANDS` without importing them, so ``spherecal --help`` and the
+argparse errors read as with every parser built. ``tests/cli/test_main.py`` keeps the table in step
+with the modules.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 import time
 import warnings
 from contextlib import nullcontext
-from typing import Iterable, NoReturn, Sequence
+from types import ModuleType
+from typing import Iterable, NamedTuple, NoReturn, Sequence
 
 from .. import profiling
 from ..version import __version__
 from ..errors import SpherecalError
-from . import (
-    apply,
-    convert,
-    demo,
-    export,
-    fit,
-    fit_pair,
-    fleet,
-    heading,
-    inspect,
-    live,
-    options,
-    plot,
-    record,
-    report,
-    simulate,
-)
 from .terminal import ReadProgress, one_line, quiet_stdout, warning_printer
 
-COMMANDS = (fit, export, convert, apply, simulate, fit_pair, heading, record, plot, report, live, inspect, demo,
-            fleet)
+
+class Command(NamedTuple):
+    """One subcommand of :data:`COMMANDS`.
+
+    Attributes
+    ----------
+    name : str
+        What the user types (``spherecal NAME ...``).
+    module : str
+        Its module in this package (``spherecal.cli.MODULE``, with ``add_parser`` and ``run``).
+    help : str
+        Its line in ``spherecal --help``: the ``help`` its ``add_parser`` gives.
+    """
+
+    name: str
+    module: str
+    help: str
+
+
+COMMANDS: tuple[Command, ...] = (
+    Command("fit", "fit", "fit a calibration to a recording"),
+    Command("export", "export", "write a calibration for another ecosystem"),
+    Command("convert", "convert", "read an exported calibration back into spherecal's JSON"),
+    Command("apply", "apply", "apply a calibration to a recording"),
+    Command("simulate", "simulate", "make a synthetic cloud with a known truth"),
+    Command("fit-pair", "fit_pair", "calibrate accelerometer + magnetometer of one log, and the rotation between them"),
+    Command("heading", "heading", "magnetic and true heading from a magnetometer calibration"),
+    Command("record", "record", "capture a serial port to a CSV, with live progress"),
+    Command("plot", "plot", "draw the figures: clouds, coverage, residuals, uncertainty"),
+    Command("report", "report", "one self-contained HTML report"),
+    Command("live", "live", "live calibration in the browser (serial, UDP or a replayed recording)"),
+    Command("inspect", "inspect", "list what a flight or robot log holds (sensors, instances, rates, raw or corrected, "
+                                  "calibration parameters)"),
+    Command("demo", "demo", "see what spherecal is for, on a real recording shipped with it"),
+    Command("fleet", "fleet", "calibrate many devices on Dask: a results table and fleet QA"),
+)
+"""Every command, in the order of ``spherecal --help``."""
+
+_BY_NAME = {c.name: c for c in COMMANDS}
+
+
+def command_module(command: Command) -> ModuleType:
+    """Import the module of a command.
+
+    Parameters
+    ----------
+    command : Command
+        One of :data:`COMMANDS`.
+
+    Returns
+    -------
+    module
+        ``spherecal.cli.<command.module>``.
+    """
+    return importlib.import_module(f"{__package__}.{command.module}")
+
+
+def command_of(argv: Sequence[str]) -> Command | None:
+    """The command a command line asks for: its first argument that is not an option (the options before
+    the command, ``--help``, ``--version`` and ``--profile``, take no value).
+
+    Parameters
+    ----------
+    argv : sequence of str
+        The command line's arguments.
+
+    Returns
+    -------
+    Command or None
+        None when there is no such argument or it names no command (argparse then prints the help, the
+        version or the error, as with every parser built).
+
+    Examples
+    --------
+    >>> command_of(["--profile", "fit", "r.csv"]).module
+    'fit'
+    >>> command_of(["--help"]) is None
+    True
+    """
+    name = next((a for a in argv if not a.startswith("-")), None)
+    return _BY_NAME.get(name) if name is not None else None
 
 
 class Parser(argparse.ArgumentParser):
@@ -60,8 +130,14 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The parser of every command (:data:`COMMANDS`, in that order).
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command (:data:`COMMANDS`, in that order), or of one.
+
+    Parameters
+    ----------
+    command : str, optional
+        Build only this command's parser (and import only its module): the others are listed, with
+        their help, by name only, so ``--help`` and the errors read the same; they take no arguments.
 
     Returns
     -------
@@ -69,6 +145,12 @@ def build_parser() -> argparse.ArgumentParser:
         Parsing gives a namespace with ``command``, ``run`` (the command's ``run``) and
         ``progress`` (None; :func:`main` sets the read-progress callable).
     """
+    return _parser(None if command is None else {command})
+
+
+def _parser(real: set[str] | None) -> argparse.ArgumentParser:
+    """The parser with the real parsers of the commands ``real`` (None: every command); the others are
+    listed by name and help only (nothing imported)."""
     ap = Parser(
         prog="spherecal",
         description="Calibrate 3-axis magnetometers and accelerometers from a free-hand cloud of readings. "
@@ -79,13 +161,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help="print where the time went, stage by stage, on standard error (or SPHERECAL_PROFILE=1)")
     ap.set_defaults(run=None, progress=None)
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
-    for command in COMMANDS:
-        command.add_parser(sub)
+    for c in COMMANDS:
+        if real is None or c.name in real:
+            command_module(c).add_parser(sub)
+        else:
+            sub.add_parser(c.name, help=c.help)
     return ap
 
 
-def signed_value_options() -> set[str]:
+def signed_value_options(command: str | None = None) -> set[str]:
     """The options whose value may start with ``-`` (``--axes -Y,+X,-Z``).
+
+    Parameters
+    ----------
+    command : str, optional
+        Those of this command only (default: of every command).
 
     Returns
     -------
@@ -93,7 +183,10 @@ def signed_value_options() -> set[str]:
         Those of the shared option groups and those a command module lists in its
         ``SIGNED_VALUE_OPTIONS``.
     """
-    return set(options.SIGNED_VALUE_OPTIONS).union(*(getattr(c, "SIGNED_VALUE_OPTIONS", ()) for c in COMMANDS))
+    from . import options
+
+    modules = [command_module(c) for c in COMMANDS if command is None or c.name == command]
+    return set(options.SIGNED_VALUE_OPTIONS).union(*(getattr(m, "SIGNED_VALUE_OPTIONS", ()) for m in modules))
 
 
 def join_signed_values(argv: Sequence[str], options: Iterable[str]) -> list[str]:
@@ -146,10 +239,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     int
         The exit code.
     """
-    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    command = command_of(argv)  # build and import that command only: start-up
+    parser = _parser({command.name} if command else set())  # no command: --help, --version, an error
+    signed = signed_value_options(command.name) if command else ()
     try:
-        args = parser.parse_args(join_signed_values(argv, signed_value_options()))
+        args = parser.parse_args(join_signed_values(argv, signed))
     except SystemExit as exc:  # --help, --version, or a usage error already printed on one line
         return exc.code if isinstance(exc.code, int) else 2
     if args.run is None:
