@@ -62,7 +62,6 @@ def run(args: argparse.Namespace) -> int:
         The readings cannot support a calibration (exit 3); nothing is written.
     """
     from ..export import export, format_for
-    from ..report.text import summary
 
     if logs.is_log(args):  # flight and robot logs: raw readings, the vehicle's calibration, orientation
         extra = [o for o, v in (("--gyro-columns", args.gyro_columns), ("--gyro-file", args.gyro_file)) if v]
@@ -82,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
         for n in notes:
             print(n, file=sys.stderr)
     else:
+        from ..report.text import summary
+
         print(summary(cal, source=args.file))
         if notes:
             print("\n" + "\n".join(notes))

@@ -17,6 +17,24 @@ columns (:mod:`~spherecal.fleet.table`) and the fleet QA with its equations
 
 from __future__ import annotations
 
-from .job import FleetResult, qa_paths, run
+from typing import TYPE_CHECKING
 
 __all__ = ["run", "FleetResult", "qa_paths"]
+
+if TYPE_CHECKING:
+    from .job import FleetResult, qa_paths, run
+
+
+def __getattr__(name: str):
+    # the job (its engine, inputs, tasks, QA and table modules) is imported when first asked for:
+    # ``spherecal fit`` imports :mod:`spherecal.fleet.recording` (the fit it shares with the fleet), and
+    # with it this package, on every run
+    if name in __all__:
+        from . import job
+
+        return getattr(job, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -182,7 +182,6 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
     """
     from .. import axes as axes_mod
     from .. import io
-    from ..fit.stream import fit_stream
     from ..units import canonical
 
     path = str(path)
@@ -192,6 +191,8 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
     fmt = s.format or io.detect_format(path)
     big = s.stream or (io.text.file_size(path) > io.STREAM_BYTES and fmt in ("text", "parquet"))
     if big:
+        from ..fit.stream import fit_stream
+
         sensor, decided, extra = _decide(s, s.sensor, s.units)
         make_blocks, names = io.stream(path, columns=s.columns, sensor=sensor, format=fmt, axes=s.axes,
                                        progress=progress)

@@ -195,7 +195,7 @@ def detect_format(path: str | Path) -> str:
     for magic, fmt in _MAGIC:
         if head.startswith(magic):
             return fmt
-    from .logs.tlog import looks_like_tlog
+    from .logs.common import looks_like_tlog
 
     if looks_like_tlog(head):
         return "tlog"
@@ -325,7 +325,7 @@ def check_format(path: str | Path, fmt: str) -> None:
     if any(head.startswith(m) for m, f in _MAGIC if f == fmt):
         return
     if fmt == "tlog":
-        from .logs.tlog import looks_like_tlog
+        from .logs.common import looks_like_tlog
 
         if looks_like_tlog(head):
             return

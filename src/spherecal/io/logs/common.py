@@ -326,6 +326,17 @@ def _topic_matches(name: str, topic) -> bool:
     return a == b or a.rstrip("0123456789") == b
 
 
+def looks_like_tlog(head: bytes) -> bool:
+    """A MAVLink telemetry log's start (:mod:`.tlog`): eight bytes of a plausible time (years 2000-2100
+    in µs) then a MAVLink 1 or 2 start byte. Here, not in :mod:`.tlog`, so that sniffing a file's format
+    (:func:`spherecal.io.detect_format`) does not import the readers.
+    """
+    if len(head) < 9 or head[8] not in (0xFE, 0xFD):
+        return False
+    t = int.from_bytes(head[:8], "big")
+    return 946684800e6 <= t <= 4102444800e6
+
+
 def interp(t_src, values, t_dst) -> np.ndarray:
     """Linear interpolation of a (n,) or (n, k) series to other times (held at the ends)."""
     t_src = np.asarray(t_src, dtype=float)

@@ -34,21 +34,13 @@ import numpy as np
 from ...errors import InputError
 from .ardupilot import PrintCounter, CorrectionUnknown, accel_correction, compass_correction, compass_names, compass_slot, \
     motor_after_matrix, parse_version, undo, COMPASS_SOURCE
-from .common import (LogContents, LogSeries, Motion, ParamTimeline, Source, detruncate, interp, need,
+from .common import (LogContents, LogSeries, Motion, ParamTimeline, Source, detruncate, interp, looks_like_tlog, need,
                      rate_and_duration)
 
 MAG_MESSAGES = {"RAW_IMU": 0, "SCALED_IMU2": 1, "SCALED_IMU3": 2}
 _TYPES = ["HEARTBEAT", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU", "SENSOR_OFFSETS",
           "PARAM_VALUE", "SYS_STATUS", "VFR_HUD", "ATTITUDE", "STATUSTEXT", "AUTOPILOT_VERSION"]
 MAV_AUTOPILOT = {3: "ardupilot", 12: "px4"}
-
-
-def looks_like_tlog(head: bytes) -> bool:
-    """Eight bytes of a plausible time (years 2000-2100 in µs) then a MAVLink 1 or 2 start byte."""
-    if len(head) < 9 or head[8] not in (0xFE, 0xFD):
-        return False
-    t = int.from_bytes(head[:8], "big")
-    return 946684800e6 <= t <= 4102444800e6
 
 
 def load_tlog(path, params_file: ParamTimeline | None = None) -> LogContents:
