@@ -102,3 +102,10 @@ def test_a_command_imports_its_own_module_only(command):
     r = subprocess.run([sys.executable, "-c", code, command.name, "--help"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["0", command.module]
+
+
+def test_examples_run():
+    import doctest
+
+    result = doctest.testmod(main_mod)
+    assert result.attempted >= 3 and result.failed == 0
