@@ -25,7 +25,6 @@ options (``field``, ``model``, ``method``, ``prior``, ``checks``, ``units``, ``s
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Callable, Mapping
@@ -192,6 +191,8 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
     fmt = s.format or io.detect_format(path)
     big = s.stream or (io.text.file_size(path) > io.STREAM_BYTES and fmt in ("text", "parquet"))
     if big:
+        from concurrent.futures import ThreadPoolExecutor
+
         from ..fit.stream import fit_stream
 
         sensor, decided, extra = _decide(s, s.sensor, s.units)
