@@ -15,6 +15,11 @@ wall time (best of ``--repeat``) and peak resident memory (``/usr/bin/time -v``)
 command line (``spherecal fit FILE --json``); the peers run a script that loads the same file with
 ``numpy.loadtxt`` (the fastest loader their documentation leaves to the user) and calls their fit.
 Results: bench/out/speed.json and a markdown table on stdout.
+
+Bytecode: the source tree is byte-compiled first (``compileall``), as ``pip install`` does and as
+any machine has after the first run; where ``PYTHONDONTWRITEBYTECODE`` is set (this project's
+machine sets it) an editable install would otherwise recompile every module on every command
+(0.1-0.2 s of start-up, for spherecal and for the bare script, which imports from the same tree).
 """
 
 from __future__ import annotations
@@ -161,6 +166,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--peers", default="magyc ellipsoid_fit|magcal ellipsoid_fit|magcc calibrate_lm|circuitpython-mag-cal")
     a = ap.parse_args()
+    import compileall
+
+    compileall.compile_dir(str(common.ROOT / "src"), quiet=1)
     inproc = in_process([])
     print(common.md_table(inproc, ["what", "ms", "ratio"], ["one fit of 1500 readings, in process", "ms (median of 20)",
                                                              "× bare Li-Griffiths"]))

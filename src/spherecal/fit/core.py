@@ -255,7 +255,7 @@ def fit_3d(ctx: Context, start: Calibration | None, evecs, thickness) -> Solutio
     centre0 = full_starts[0][:3] if full_starts else (ks[0] if ks else np.zeros(3))
     W0 = matrix_of("full", 3, full_starts[0][3:]) if full_starts else np.eye(3)
     with stage("spread subsample"):
-        cells = prep.map_blocks(lambda b: fine_cells((b - centre0) @ W0))
+        cells = prep.map_column_blocks(lambda X: fine_cells(W0.T @ (X - centre0[:, None]), columns=True))
         sub = spread_subsample_cells(cells, opts.max_refine)
         del cells
         xs = (prep.x[sub] - prep.c) / prep.s

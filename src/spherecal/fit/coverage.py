@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import longitude, rownorm
+from ..geometry import colnorm, longitude
 from ..quality import EmptyRegion
 
 BAND_CELLS = (1, 15, 34, 34, 15, 1)
@@ -36,13 +36,14 @@ _NEIGHBOUR_COS = np.cos(np.radians(42.0))
 AXIS_NAMES = ("X", "Y", "Z")
 
 
-def cell_index(directions: np.ndarray, norms: np.ndarray | None = None) -> np.ndarray:
-    """Cell number 0..99 of each direction (rows of a (n, 3) array; need not be unit length;
-    ``norms``: their lengths, when the caller has them)."""
-    v = np.asarray(directions, dtype=float)
-    norm = rownorm(v) if norms is None else norms
+def cell_index(directions: np.ndarray, norms: np.ndarray | None = None, *, columns: bool = False) -> np.ndarray:
+    """Cell number 0..99 of each direction (rows of a (n, 3) array, or columns of a (3, n) one with
+    ``columns``; need not be unit length; ``norms``: their lengths, when the caller has them)."""
+    V = np.asarray(directions, dtype=float)
+    V = V if columns else V.T
+    norm = colnorm(V) if norms is None else norms
     norm = np.where(norm > 0, norm, 1.0)
-    z = np.clip(v[:, 2] / norm, -1.0, 1.0)
+    z = np.clip(V[2] / norm, -1.0, 1.0)
     # band j holds z in (edge[j+1], edge[j]]: the number of ascending edges below z, counted by
     # comparisons (what searchsorted(side="left") returns, several times faster on seven edges)
     below = np.zeros(len(z), dtype=np.intp)
@@ -50,7 +51,7 @@ def cell_index(directions: np.ndarray, norms: np.ndarray | None = None) -> np.nd
         below += z > edge
     band = len(BAND_CELLS) - below
     band = np.clip(band, 0, len(BAND_CELLS) - 1)
-    lon = longitude(v[:, 0], v[:, 1])
+    lon = longitude(V[0], V[1])
     k = np.asarray(BAND_CELLS)[band]
     sector = np.minimum((lon / (2 * np.pi) * k).astype(int), k - 1)
     return _BAND_OFFSETS[band] + sector

@@ -255,6 +255,11 @@ def distances(theta: np.ndarray, x: np.ndarray, model: str) -> np.ndarray:
     return _distances_cols(theta, _columns(x), model)
 
 
+def distances_of_columns(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
+    """:func:`distances` of readings given as columns X (d, n)."""
+    return _distances_cols(theta, X, model)
+
+
 def distance_jacobian(theta: np.ndarray, x: np.ndarray, model: str):
     """Distances (4) and their Jacobian (5): (r (n,), J (n, p))."""
     r, J = _distance_jacobian_cols(theta, _columns(x), model)

@@ -18,7 +18,7 @@ Normalisation
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field as dataclass_field
+from dataclasses import dataclass, field as dataclass_field, replace
 from typing import Callable, Iterator
 
 import numpy as np
@@ -121,9 +121,21 @@ class Prepared:
         """Concatenate fn(block) over the normalised blocks."""
         return np.concatenate([fn(b) for b in self.blocks()])
 
+    def column_blocks(self, size: int = 65536) -> Iterator[np.ndarray]:
+        """Normalised readings in blocks of columns (3, k): the layout of the fit's inner loops."""
+        for i in range(0, len(self.x), size):
+            X = np.ascontiguousarray(self.x[i:i + size].T)
+            X -= self.c[:, None]
+            X /= self.s
+            yield X
+
+    def map_column_blocks(self, fn: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """Concatenate fn(columns) over :meth:`column_blocks`."""
+        return np.concatenate([fn(X) for X in self.column_blocks()])
+
     def distances(self, theta, model) -> np.ndarray:
         """Distances (eq. 4 of :mod:`spherecal.fit.geometric`) of every reading, in blocks."""
-        return self.map_blocks(lambda b: geometric.distances(theta, b, model))
+        return self.map_column_blocks(lambda X: geometric.distances_of_columns(theta, X, model))
 
     def gauss_newton_info(self, theta, model):
         """(J^T J, robust sigma) of the distances over all readings, block by block."""
@@ -168,10 +180,11 @@ def prepare(samples, *, robust: bool = False, seed: int = 0) -> Prepared:
             start = (sc.centre, sc.matrix)
     c, s = normalisation(x)
     check_spread(s, c, len(x))
+    prep = Prepared(x, idx, n_total, n_dropped, c, s, np.zeros((10, 10)), rejected=rejected, start=start)
     S = np.zeros((10, 10))
-    for i in range(0, len(x), 65536):  # in bounded memory
-        S += algebraic.moment_matrix((x[i:i + 65536] - c) / s) * len(x[i:i + 65536])
-    return Prepared(x, idx, n_total, n_dropped, c, s, S / len(x), rejected=rejected, start=start)
+    for X in prep.column_blocks():  # in bounded memory
+        S += algebraic.moment_sum(X)
+    return replace(prep, S=S / len(x))
 
 
 def normalisation(x: np.ndarray) -> tuple[np.ndarray, float]:

@@ -44,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..quality import GOOD, Quality
-from ..geometry import rownorm
+from ..geometry import colnorm
 from . import coverage as cov_mod
 
 def predicted_norm_error(offset, matrix, field, covariance, directions) -> np.ndarray:
@@ -99,31 +99,32 @@ class _CloudStats:
         self.mag_sum = self.mag_sumsq = 0.0
         self.dir_sum = np.zeros(3)
 
-    def add(self, raw, h, hp, inlier):
+    def add(self, R, H, HP, inlier):
+        """One block given as columns: raw readings R, calibrated H and projected HP, each (3, k)."""
         F = self.F
-        mag_raw = rownorm(raw)
+        mag_raw = colnorm(R)
         self.raw_sum += float(mag_raw.sum())
         self.raw_sumsq += float(mag_raw @ mag_raw)
         rel = mag_raw / F - 1.0
         self.raw_rel2 += float(rel @ rel)
-        self.n += len(raw)
+        self.n += R.shape[1]
         every = bool(inlier.all())
-        hi = h if every else h[inlier]
-        if not len(hi):
+        hi = H if every else H[:, inlier]
+        if not hi.shape[1]:
             return
-        nh = rownorm(hi)
-        m = nh if hp is h else rownorm(hp if every else hp[inlier])
+        nh = colnorm(hi)
+        m = nh if HP is H else colnorm(HP if every else HP[:, inlier])
         e = m - F
         self.e2_in += float(e @ e)
-        self.n_in += len(hi)
+        self.n_in += hi.shape[1]
         self.mag_sum += float(m.sum())
         self.mag_sumsq += float(m @ m)
-        cells = cov_mod.cell_index(hi, nh)
+        cells = cov_mod.cell_index(hi, nh, columns=True)
         self.counts += np.bincount(cells, minlength=cov_mod.N_CELLS)
         for k in range(3):
-            self.cell_sums[:, k] += np.bincount(cells, weights=hi[:, k], minlength=cov_mod.N_CELLS)
+            self.cell_sums[:, k] += np.bincount(cells, weights=hi[k], minlength=cov_mod.N_CELLS)
         inv = 1.0 / np.maximum(nh, 1e-300)
-        self.dir_sum += inv @ hi
+        self.dir_sum += hi @ inv
 
 
 def build_warnings(q: dict, sensor: str | None, planar_note: str | None) -> list[str]:
@@ -184,9 +185,9 @@ def summarise(*, raw, offset, M, F, inlier, project, sigma_rel, phys_cov, predic
     readings were set aside by the screen before the fit (they count as outliers)."""
     st = _CloudStats(F)
     for i in range(0, len(raw), 65536):
-        r = raw[i:i + 65536]
-        h = (r - offset) @ M.T
-        st.add(r, h, h if project is None else h @ project.T, inlier[i:i + 65536])
+        R = np.ascontiguousarray(raw[i:i + 65536].T)
+        H = M @ (R - np.asarray(offset, dtype=float)[:, None])
+        st.add(R, H, H if project is None else project @ H, inlier[i:i + 65536])
     rms = float(np.sqrt(st.e2_in / st.n_in) / F * 100) if st.n_in else float("nan")
     mean_raw = st.raw_sum / max(st.n, 1)
     if field_given:  # the raw unit may differ from the field's: compare the spread only

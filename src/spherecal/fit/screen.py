@@ -250,7 +250,8 @@ def screen(x: np.ndarray, *, seed: int = 0, quick: bool = True) -> Screen:
         radius = abs(float(np.linalg.det(first[1]))) ** (-1.0 / 3.0)  # in the units of z (about 1)
         if sigma * radius <= QUICK_SIGMA and abs(np.log(radius)) < np.log(2.0):
             test = Screen(np.ones(0, dtype=bool), (c + s * first[0]) * k, (first[1] / s) / k, sigma, limit)
-            keep = test.keeps(x)  # every reading, in the raw unit: one affine map and a norm
+            keep = np.concatenate([test.keeps_columns(np.ascontiguousarray(x[i:i + 65536].T))  # every reading, in
+                                   for i in range(0, n, 65536)])  # the raw unit: one affine map and a norm
             if np.all(keep):
                 return Screen(keep, None, None, sigma, limit)
     z = (x / k - c) / s
