@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/speed.py [--sizes 1e3,1e4,1e5,1e6,1e7] [--peer-max 1e6] [--repeat 3]
     .venv/bin/python bench/speed.py --in-process-only
+    .venv/bin/python bench/speed.py --against REV [--rounds 3]   # the in-process fit at REV and here, side by side
 
 In process: one fit of the same 1500-reading cloud (the accuracy benchmark's board), median of 20,
 ``spherecal.fit`` (robust, model ladder, every quality figure) against a bare Li-Griffiths solve
@@ -15,6 +16,10 @@ wall time (best of ``--repeat``) and peak resident memory (``/usr/bin/time -v``)
 command line (``spherecal fit FILE --json``); the peers run a script that loads the same file with
 ``numpy.loadtxt`` (the fastest loader their documentation leaves to the user) and calls their fit.
 Results: bench/out/speed.json and a markdown table on stdout.
+
+``--against REV``: the in-process figures of revision REV (its ``src`` exported by ``git archive``,
+bytecode compiled, as bench/startup.py does) and of this tree, each in its own process, in
+alternating rounds: the comparison to use when the machine's speed drifts between runs.
 
 Bytecode: the source tree is byte-compiled first (``compileall``), as ``pip install`` does and as
 any machine has after the first run; where ``PYTHONDONTWRITEBYTECODE`` is set (this project's
@@ -158,9 +163,41 @@ def in_process(rows, with_peers=True):
     return rows
 
 
+AT_REVISION = """
+import sys, json, time, numpy as np
+sys.path.insert(0, sys.argv[1]); sys.path.insert(1, {bench!r})
+import spherecal
+assert spherecal.__file__.startswith(sys.argv[1])
+from spherecal.simulate import simulate
+from accuracy import BOARD
+from speed import bare_li_griffiths, median_ms
+x = simulate(1500, seed=0, **BOARD).raw
+print(json.dumps({{"lg": median_ms(lambda: bare_li_griffiths(x)), "fit": median_ms(lambda: spherecal.fit(x))}}))
+"""
+
+
+def against(rev: str, rounds: int) -> list[dict]:
+    """The in-process fit at ``rev`` and in this tree, each in its own process, alternating."""
+    import json
+
+    from startup import export
+
+    trees = [(rev, export(rev, compiled=True)), ("this tree", common.ROOT / "src")]
+    rows = []
+    for k in range(rounds):
+        for name, src in trees:
+            r = subprocess.run([sys.executable, "-c", AT_REVISION.format(bench=str(common.BENCH)), str(src)],
+                               capture_output=True, text=True, check=True)
+            m = json.loads(r.stdout)
+            rows.append({"round": k + 1, "tree": name, "lg_ms": m["lg"], "fit_ms": m["fit"], "ratio": m["fit"] / m["lg"]})
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--in-process-only", action="store_true")
+    ap.add_argument("--against", metavar="REV", help="the in-process fit at REV beside this tree's")
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--sizes", default="1e3,1e4,1e5,1e6,1e7")
     ap.add_argument("--peer-max", type=float, default=1e6)
     ap.add_argument("--repeat", type=int, default=3)
@@ -169,6 +206,12 @@ def main():
     import compileall
 
     compileall.compile_dir(str(common.ROOT / "src"), quiet=1)
+    if a.against:
+        rows = against(a.against, a.rounds)
+        common.save("speed_against.json", rows)
+        print(common.md_table(rows, ["round", "tree", "lg_ms", "fit_ms", "ratio"],
+                              ["round", "tree", "bare Li-Griffiths ms", "spherecal.fit ms", "× bare"]))
+        return
     inproc = in_process([])
     print(common.md_table(inproc, ["what", "ms", "ratio"], ["one fit of 1500 readings, in process", "ms (median of 20)",
                                                              "× bare Li-Griffiths"]))
