@@ -32,3 +32,17 @@ def test_streaming_matches_in_memory():
     a, b = sim.score(mem)["norm_rms"], sim.score(st)["norm_rms"]
     assert b < 3 * a + 2e-4
     assert np.abs(st.offset - mem.offset).max() < 2e-3
+
+
+def test_outlier_share_is_of_every_reading_streamed():
+    # the warning's share counts the stream's readings, not the subsample the quality figures are on
+    sim = simulate(60000, seed=7, noise=0.005, **BOARD)
+    x = sim.raw.copy()
+    rng = np.random.default_rng(1)
+    far = rng.choice(len(x), 6000, replace=False)
+    x[far] *= 3.0  # 10 % far outliers
+    st = fit_stream(lambda: (x[i:i + 9000] for i in range(0, len(x), 9000)), max_refine=2000)
+    share = 100 * st.quality.n_outliers / st.quality.n_samples
+    assert 9.5 <= share <= 11
+    (warning,) = [w for w in st.quality.warnings if "set aside as outliers" in w]
+    assert f"({share:.1f} %)" in warning

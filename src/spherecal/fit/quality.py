@@ -231,7 +231,11 @@ def summarise(*, raw, offset, M, F, inlier, project, sigma_rel, phys_cov, predic
         advice=advice,
         basis=basis,
     )
-    warn_in = dict(qd, n_fitted_total=len(raw) + int(n_rejected), prior_held=prior_held)
+    # the share of outliers is of every usable reading: a streamed fit's raw readings are its subsample
+    # (its warning said "61999 samples (99.0 %)" of 210000 readings: 61348 screened out of the stream
+    # over 651 subsampled + 61348)
+    usable = int(n_total) - int(n_dropped) if n_total is not None else len(raw) + int(n_rejected)
+    warn_in = dict(qd, n_fitted_total=max(usable, len(raw) + int(n_rejected)), prior_held=prior_held)
     if sensor == "accelerometer" and tau >= 10:
         warn_in["correlation_time"] = 1.0  # static poses are correlated by design
     qd["warnings"] = tuple(build_warnings(warn_in, sensor, planar_note))
