@@ -30,6 +30,11 @@ rule               holds when
                    singular values of the matrix over the nominal gain: MEMS sensitivities are
                    within a few % of nominal, so a larger correction fits the vehicle's motion,
                    not the sensor).
+``mixed``          more than half of the usable readings were set aside as outliers (the screen
+                   and the M-estimator together; for a streamed fit the M-estimator's count is of
+                   its subsample, so the share is a lower bound): the fit describes a minority of
+                   the readings, as when two sensors' columns are interleaved; the screen applies
+                   the same 50 % rule before the fit.
 =================  ==========================================================================
 
 A ``magnitude`` refusal whose readings fit another unit of the same kind exactly where a unit was
@@ -53,6 +58,7 @@ from ..units import ACCELERATION, KIND, MAGNETIC, factor, physical
 NOT_ELLIPSOID_PERCENT = 15.0
 CV_RATIO, CV_MARGIN_PERCENT, CV_PREDICTED_PERCENT, CV_ALONE_PERCENT = 2.5, 5.0, 5.0, 50.0
 PREDICTED_PERCENT = 50.0
+MAX_OUTLIER_SHARE = 0.5  # the screen's own limit (spherecal.fit.screen.MIN_KEPT)
 MAG_RANGE_UT = (15.0, 80.0)
 ACC_RANGE_G = (0.5, 2.0)
 ACC_OFFSET_G = 0.5
@@ -87,6 +93,13 @@ def _nominal_gain(units, calibrated_units, nominal_gain):
     return None
 
 
+def outlier_share(q) -> float:
+    """Share of the usable readings set aside (the screen's and the M-estimator's): exact in memory;
+    for a streamed fit a lower bound (the M-estimator judged only its subsample)."""
+    usable = q.n_samples - q.n_dropped
+    return q.n_outliers / usable if usable > 0 else 0.0
+
+
 def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=None, nominal_gain=None) -> list[str]:
     """The reasons (one sentence each, with the figure and the limit) why these numbers are not a calibration."""
     q = quality
@@ -98,6 +111,15 @@ def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=
             f"{NOT_ELLIPSOID_PERCENT:g} %): their spread is at the level of their noise (a still device, or one "
             "that barely turned) or the columns are not one sensor's; rotate the device slowly through many "
             "orientations while recording"
+        )
+    usable = q.n_samples - q.n_dropped
+    share = outlier_share(q)
+    if usable > 0 and share > MAX_OUTLIER_SHARE:
+        out.append(
+            f"mixed: {100 * share:.0f} % of the {usable} usable readings lie far from the fitted ellipsoid (limit "
+            f"{100 * MAX_OUTLIER_SHARE:.0f} %): the calibration would describe a minority of them. A recording must be "
+            "mostly one sensor's readings: check the columns (two sensors interleaved?), the units and the serial "
+            "line (torn lines), and record again if the sensor was glitching"
         )
     pn = q.predicted_norm_error_percent
     cv_high = np.isfinite(cv) and np.isfinite(ins) and cv > CV_RATIO * ins and cv > ins + CV_MARGIN_PERCENT
