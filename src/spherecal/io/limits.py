@@ -19,7 +19,7 @@ READING_MAX = 1e100
 READING_MIN = 1e-90
 
 
-TYPICAL_ROWS = 4096  # the typical reading of a larger array is the median over this many evenly spaced rows
+TYPICAL_ROWS = 1024  # the typical reading of a larger array is the median over this many evenly spaced rows
 
 
 def _typical(x) -> float:

@@ -18,6 +18,7 @@ import os
 import re
 import warnings
 from dataclasses import dataclass, field
+from functools import total_ordering
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -450,6 +451,55 @@ def _parse_block(block: bytes, info: TableInfo, first_line: int, fast: bool = Fa
 
 ProgressCallback = Callable[[int, int], None]  # progress(bytes read so far, file size)
 
+
+@total_ordering
+class LineNumber:
+    """The 1-based number of the line that starts at byte ``offset`` of a data block, counted only
+    when a message needs it (counting every block's lines cost a pass over each block; a bad line is
+    rare): an int in arithmetic and comparisons."""
+
+    def __init__(self, info: TableInfo, offset: int):
+        self._info, self._offset, self._value = info, offset, None
+
+    def __int__(self) -> int:
+        if self._value is None:
+            n, todo = self._info.data_line, self._offset - self._info.data_offset
+            with open(self._info.path, "rb") as fh:
+                fh.seek(self._info.data_offset)
+                while todo > 0:
+                    chunk = fh.read(min(todo, 1 << 22))
+                    if not chunk:
+                        break
+                    n += chunk.count(b"\n")
+                    todo -= len(chunk)
+            self._value = n
+        return self._value
+
+    __index__ = __int__
+
+    def __add__(self, k) -> int:
+        return int(self) + int(k)
+
+    __radd__ = __add__
+
+    def __sub__(self, k) -> int:
+        return int(self) - int(k)
+
+    def __rsub__(self, k) -> int:
+        return int(k) - int(self)
+
+    def __eq__(self, other) -> bool:
+        return int(self) == int(other)
+
+    def __lt__(self, other) -> bool:
+        return int(self) < int(other)
+
+    def __hash__(self) -> int:
+        return hash(int(self))
+
+    def __repr__(self) -> str:
+        return str(int(self))
+
 _PLAIN_LINE_BYTES = 100  # a plain block's lines are shorter: every number is below 1e99 in magnitude
 
 
@@ -560,7 +610,7 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
     """
     total = file_size(info.path)
     fast = total >= ARROW_MIN_BYTES  # pyarrow pays for its start-up on files this large
-    line_no = info.data_line
+    offset = info.data_offset  # of the next block, in the file
     with open(info.path, "rb") as fh:
         fh.seek(info.data_offset)
         tail = b""
@@ -577,12 +627,13 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
             if progress is not None:
                 progress(fh.tell(), total)
             lazy = lazy_columns is not None and info.delimiter is not None and len(info.delimiter) == 1
+            line_no = LineNumber(info, offset)
             arr = LazyBlock(block, info, line_no, fast, lazy_columns) if lazy else _parse_block(block, info, line_no, fast)
-            line_no += block.count(b"\n")
+            offset += len(block)
             if len(arr):
                 yield arr
         if tail.strip():
-            arr = _parse_block(tail, info, line_no, fast)
+            arr = _parse_block(tail, info, LineNumber(info, offset), fast)
             if len(arr):
                 yield arr
 
