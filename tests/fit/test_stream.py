@@ -46,3 +46,27 @@ def test_outlier_share_is_of_every_reading_streamed():
     assert 9.5 <= share <= 11
     (warning,) = [w for w in st.quality.warnings if "set aside as outliers" in w]
     assert f"({share:.1f} %)" in warning
+
+
+def test_interleaved_sensors_streamed_are_refused_as_mixed():
+    # the streamed fit's M-estimator judges only its spread subsample; the share it sets aside over every
+    # reading is estimated on the first pass's uniform sample, so the file is refused as in memory
+    from spherecal.errors import InsufficientDataError
+
+    parts = [simulate(20000, seed=k, scale=(1.05, 0.97, 1.0), offset=(3.0, -2.0, 1.0), counts_per_unit=cpu,
+                      noise=0.004).raw for k, cpu in enumerate((1000.0, 8000.0, 60000.0))]
+    x = np.empty((60000, 3))
+    for k, p in enumerate(parts):
+        x[k::3] = p
+    x = np.round(x)
+    blocks = lambda: (x[i:i + 20000] for i in range(0, len(x), 20000))  # noqa: E731
+    with pytest.raises(InsufficientDataError, match=r"mixed: 6[5-9] % of the 60000 usable readings"):
+        fit_stream(blocks)
+    cal = fit_stream(blocks, checks=False)
+    assert any(w.startswith("refusal rule overridden (checks off): mixed:") for w in cal.quality.warnings)
+    # a clean stream with 10 % far outliers is not refused
+    sim = simulate(30000, seed=3, noise=0.005, **BOARD)
+    y = sim.raw.copy()
+    y[::10] *= 3.0
+    ok = fit_stream(lambda: (y[i:i + 7000] for i in range(0, len(y), 7000)))
+    assert not any("mixed" in w for w in ok.quality.warnings)

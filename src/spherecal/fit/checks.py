@@ -31,10 +31,11 @@ rule               holds when
                    within a few % of nominal, so a larger correction fits the vehicle's motion,
                    not the sensor).
 ``mixed``          more than half of the usable readings were set aside as outliers (the screen
-                   and the M-estimator together; for a streamed fit the M-estimator's count is of
-                   its subsample, so the share is a lower bound): the fit describes a minority of
-                   the readings, as when two sensors' columns are interleaved; the screen applies
-                   the same 50 % rule before the fit.
+                   and the M-estimator together; a streamed fit, whose M-estimator judges only a
+                   subsample spread over directions, estimates the share on the uniform random
+                   sample of its first pass): the fit describes a minority of the readings, as when
+                   two sensors' columns are interleaved; the screen applies the same 50 % rule
+                   before the fit.
 =================  ==========================================================================
 
 A ``magnitude`` refusal whose readings fit another unit of the same kind exactly where a unit was
@@ -100,8 +101,11 @@ def outlier_share(q) -> float:
     return q.n_outliers / usable if usable > 0 else 0.0
 
 
-def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=None, nominal_gain=None) -> list[str]:
-    """The reasons (one sentence each, with the figure and the limit) why these numbers are not a calibration."""
+def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=None, nominal_gain=None,
+             outlier_share: float | None = None) -> list[str]:
+    """The reasons (one sentence each, with the figure and the limit) why these numbers are not a calibration;
+    ``outlier_share``: the share of the usable readings set aside when the count is not it (a streamed fit's
+    estimate on a uniform sample), else :func:`outlier_share` of the quality figures."""
     q = quality
     out = []
     ins, cv = q.residual_rms_percent, q.residual_rms_cv_percent
@@ -113,7 +117,7 @@ def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=
             "orientations while recording"
         )
     usable = q.n_samples - q.n_dropped
-    share = outlier_share(q)
+    share = globals()["outlier_share"](q) if outlier_share is None else outlier_share
     if usable > 0 and share > MAX_OUTLIER_SHARE:
         out.append(
             f"mixed: {100 * share:.0f} % of the {usable} usable readings lie far from the fitted ellipsoid (limit "

@@ -136,15 +136,29 @@ def fit_prepared(prep: Prepared, options: FitOptions | None = None, *, start: Ca
     with stage("quality figures"):
         cal = assemble(prep, sol, field=opts.field, method=opts.method, sensor=opts.sensor, units=opts.units,
                        calibrated_units=opts.calibrated_units, metadata=meta)
-    return judge(cal, opts.nominal_gain, opts.checks)
+    share = None
+    if prep.sample is not None and ctx.robust:
+        share = max(checks.outlier_share(cal.quality), sample_outlier_share(cal, prep.sample))
+    return judge(cal, opts.nominal_gain, opts.checks, outlier_share=share)
 
 
-def judge(cal: Calibration, nominal_gain: float | None, enforce: bool) -> Calibration:
-    """Apply the refusal rules and notes of :mod:`spherecal.fit.checks` to a fitted calibration."""
+def sample_outlier_share(cal: Calibration, sample: np.ndarray) -> float:
+    """Share of a uniform random sample of the readings outside the fit's inlier band (|norm residual|
+    above TUKEY_C times the noise): a streamed fit's estimate of the share it sets aside over every
+    reading (its own count covers the screen's rejections and its spread subsample only)."""
+    r = np.abs(np.linalg.norm(cal.apply(sample), axis=1) / cal.field - 1.0)
+    limit = TUKEY_C * cal.quality.noise_percent / 100
+    return float(np.mean(~(r <= limit))) if len(r) else 0.0
+
+
+def judge(cal: Calibration, nominal_gain: float | None, enforce: bool, outlier_share: float | None = None) -> Calibration:
+    """Apply the refusal rules and notes of :mod:`spherecal.fit.checks` to a fitted calibration
+    (``outlier_share``: the share of readings set aside, when the quality figures' count is not it)."""
     q = cal.quality
     kw = dict(quality=q, offset=cal.offset, field=cal.field)
     reasons = checks.refusals(matrix=cal.matrix, sensor=cal.sensor, units=cal.units,
-                              calibrated_units=cal.calibrated_units, nominal_gain=nominal_gain, **kw)
+                              calibrated_units=cal.calibrated_units, nominal_gain=nominal_gain,
+                              outlier_share=outlier_share, **kw)
     if reasons and enforce:
         meant = checks.unit_mismatch(matrix=cal.matrix, field=cal.field, sensor=cal.sensor, units=cal.units)
         if meant is not None:

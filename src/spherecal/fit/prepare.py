@@ -101,6 +101,8 @@ class Prepared:
     rejected: np.ndarray = dataclass_field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     start: tuple | None = None  # (centre, W) of the robust screen: |W (x - centre)| = 1, raw units
     n_rejected: int | None = None  # readings set aside by the screen (default: len(rejected))
+    sample: np.ndarray | None = None  # a uniform random sample of every usable reading (streamed fits: x is
+    # spread over directions, not uniform); the refusal rules judge the share of outliers on it
 
     @property
     def rejected_count(self) -> int:
