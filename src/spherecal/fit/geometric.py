@@ -215,8 +215,8 @@ def _surface(theta: np.ndarray, X: np.ndarray, model: str) -> tuple:
     return r, M, E, n, U, Mu, g
 
 
-def _distances_cols(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
-    """Distances (4) of readings given as columns X (d, n)."""
+def distances_of_columns(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
+    """:func:`distances` of readings given as columns X (d, n)."""
     return _surface(theta, X, model)[0]
 
 
@@ -252,12 +252,7 @@ def _distance_jacobian_cols(theta: np.ndarray, X: np.ndarray, model: str):
 
 def distances(theta: np.ndarray, x: np.ndarray, model: str) -> np.ndarray:
     """Signed distances to the fitted surface in the raw (normalised) frame, eq. (4)."""
-    return _distances_cols(theta, _columns(x), model)
-
-
-def distances_of_columns(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
-    """:func:`distances` of readings given as columns X (d, n)."""
-    return _distances_cols(theta, X, model)
+    return distances_of_columns(theta, _columns(x), model)
 
 
 def distance_jacobian(theta: np.ndarray, x: np.ndarray, model: str):

@@ -194,11 +194,6 @@ def normalisation(x: np.ndarray) -> tuple[np.ndarray, float]:
     neither 1e300 nor 1e-300 over- or underflows when squared."""
     m = float(np.max(np.abs(x))) if len(x) else 0.0
     k = float(2.0 ** np.round(np.log2(m))) if np.isfinite(m) and m > 0 else 1.0
-    if len(x) <= _NORM_BLOCK:
-        xs = x / k
-        c = xs.mean(axis=0)
-        s = float(np.sqrt(np.mean(np.square(rownorm(xs - c)))))
-        return c * k, s * k
     # block by block (in cache), two passes: the mean, then the mean squared distance to it
     tot = np.zeros(x.shape[1])
     for i in range(0, len(x), _NORM_BLOCK):

@@ -184,9 +184,10 @@ def summarise(*, raw, offset, M, F, inlier, project, sigma_rel, phys_cov, predic
     """Compute every figure for a calibration of the (finite) raw samples; ``n_rejected`` more
     readings were set aside by the screen before the fit (they count as outliers)."""
     st = _CloudStats(F)
+    o = np.asarray(offset, dtype=float)[:, None]
     for i in range(0, len(raw), 65536):
         R = np.ascontiguousarray(raw[i:i + 65536].T)
-        H = M @ (R - np.asarray(offset, dtype=float)[:, None])
+        H = M @ (R - o)
         st.add(R, H, H if project is None else project @ H, inlier[i:i + 65536])
     rms = float(np.sqrt(st.e2_in / st.n_in) / F * 100) if st.n_in else float("nan")
     mean_raw = st.raw_sum / max(st.n, 1)

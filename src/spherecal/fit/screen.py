@@ -106,12 +106,9 @@ class Screen:
 
     def keeps(self, x: np.ndarray) -> np.ndarray:
         """Mask of the readings of ``x`` (any readings, e.g. a block of a streamed file) that pass."""
-        if self.centre is None:
-            return np.ones(len(x), dtype=bool)
-        e = (np.asarray(x, dtype=float) - self.centre) @ self.matrix
-        return np.abs(rownorm(e) - 1.0) <= self.limit
+        return self.keeps_columns(np.ascontiguousarray(np.asarray(x, dtype=float).T))
 
-    def keeps_columns(self, X: np.ndarray, out: tuple | None = None) -> np.ndarray:
+    def keeps_columns(self, X: np.ndarray, out: dict | None = None) -> np.ndarray:
         """:meth:`keeps` of readings given as columns X (3, n); ``out`` (a dict) receives the
         screened directions ``e`` (3, n) and their lengths ``norm`` (a streamed pass reuses them)."""
         if self.centre is None:

@@ -116,11 +116,7 @@ class SpreadReservoir:
         gidx = np.arange(self.seen, self.seen + len(x))
         self.seen += len(x)
         ok = usable_rows(x)
-        self.add_rows(x[ok], gidx[ok])
-
-    def add_rows(self, x: np.ndarray, gidx: np.ndarray) -> None:
-        """Finite readings with their row numbers in the whole recording."""
-        self.add_columns(np.ascontiguousarray(np.asarray(x, dtype=float).T), gidx)
+        self.add_columns(np.ascontiguousarray(x[ok].T), gidx[ok])
 
     def add_columns(self, X: np.ndarray, gidx: np.ndarray, directions: np.ndarray | None = None,
                     norms: np.ndarray | None = None) -> None:

@@ -611,6 +611,7 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
     total = file_size(info.path)
     fast = total >= ARROW_MIN_BYTES  # pyarrow pays for its start-up on files this large
     offset = info.data_offset  # of the next block, in the file
+    lazy = lazy_columns is not None and info.delimiter is not None and len(info.delimiter) == 1
     with open(info.path, "rb") as fh:
         fh.seek(info.data_offset)
         tail = b""
@@ -626,7 +627,6 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
             block, tail = chunk[:cut + 1], chunk[cut + 1:]
             if progress is not None:
                 progress(fh.tell(), total)
-            lazy = lazy_columns is not None and info.delimiter is not None and len(info.delimiter) == 1
             line_no = LineNumber(info, offset)
             arr = LazyBlock(block, info, line_no, fast, lazy_columns) if lazy else _parse_block(block, info, line_no, fast)
             offset += len(block)
