@@ -74,12 +74,24 @@ Covariance
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from ..geometry import colnorm
+
+try:  # the compiled inner loop (setup.py builds it where a C compiler is found): same results, faster
+    from . import _kernels
+except ImportError:  # pragma: no cover (the numpy path below is the reference and the fallback)
+    _kernels = None
+if os.environ.get("SPHERECAL_NO_KERNELS"):  # the numpy path on request (tests, benchmarks)
+    _kernels = None
+#: which implementation of the inner loop runs: "compiled" (``_kernels.c``) or "numpy"
+KERNELS = "numpy" if _kernels is None else "compiled"
+_MODEL_CODE = {"sphere": 0, "axis": 1, "full": 2}
+_LOSS_CODE = {"linear": 0, "huber": 1, "tukey": 2}
 
 HUBER_C = 1.345
 TUKEY_C = 4.685
@@ -217,7 +229,16 @@ def _surface(theta: np.ndarray, X: np.ndarray, model: str) -> tuple:
 
 def distances_of_columns(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
     """:func:`distances` of readings given as columns X (d, n)."""
+    if _compiled(X):
+        out = np.empty(X.shape[1])
+        _kernels.distances(np.ascontiguousarray(theta, dtype=float), X, len(X), _MODEL_CODE[model], out)
+        return out
     return _surface(theta, X, model)[0]
+
+
+def _compiled(X: np.ndarray) -> bool:
+    """True when the compiled kernels can take readings X (C-contiguous float64 columns, d = 2 or 3)."""
+    return _kernels is not None and X.dtype == np.float64 and X.flags.c_contiguous and len(X) in (2, 3)
 
 
 def _jacobian_of(surface: tuple, model: str) -> np.ndarray:
@@ -439,6 +460,15 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
     sliding along a ridge of the objective towards a degenerate quadric)."""
     X = _columns(x)
     d = len(X)
+    if _compiled(X):
+        prior = _as_prior(prior)
+        theta = np.array(theta, dtype=float)  # updated in place by the kernel
+        tau = np.nan if prior.tau is None else float(prior.tau)
+        g0 = np.nan if prior.log_gain0 is None else float(prior.log_gain0)
+        gs = float(prior.gain_sigma) if prior.gain_sigma else 0.0
+        f, it, converged = _kernels.lm(theta, X, d, _MODEL_CODE[model], _LOSS_CODE[loss], float(sigma), tau, g0, gs,
+                                       int(max_iter), float(tol), float(ftol))
+        return theta, f, it, converged
     lam = 1e-3
     f, surface = _objective(theta, X, model, loss, sigma, prior)
     it = 0

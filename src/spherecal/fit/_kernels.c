@@ -1,0 +1,564 @@
+/* Compiled inner loop of the geometric refinement (spherecal.fit.geometric).
+ *
+ * The same computation as the module's numpy functions, reading by reading: the distances (4), their
+ * Jacobian (5), the robust weights and losses (3), the isotropy and gain priors (7, 8) and the
+ * Levenberg-Marquardt iteration of _lm, with the equation numbers of geometric.py's docstring. The
+ * numpy path stays the reference (and the fallback where this module was not built); the tests run
+ * both on the same problems and compare them (tests/fit/test_kernels.py).
+ *
+ * Readings are columns: X is a C-contiguous (d, n) float64 buffer, d = 2 or 3. Parameters theta =
+ * (b_1..b_d, m_1..m_k) in the order of geometric.basis(): the diagonal, then the off-diagonal pairs
+ * (j, k), j < k, row by row; "sphere" has one m. Nothing is allocated per call; the GIL is released
+ * while the readings are processed.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+#define MAXD 3
+#define MAXP 9
+#define HUBER_C 1.345
+#define TUKEY_C 4.685
+
+enum model { SPHERE = 0, AXIS = 1, FULL = 2 };
+
+/* the per-reading functions are inlined into loops specialised for each (d, model), so that their
+ * loops over d unroll and their branches on the model fold away */
+#if defined(__GNUC__)
+#define HOT static inline __attribute__((always_inline))
+#else
+#define HOT static inline
+#endif
+
+/* numpy.maximum / numpy.minimum: a NaN propagates (C's fmax and fmin drop it) */
+static inline double npmax(double a, double b) { return a < b ? b : a; }
+static inline double npmin(double a, double b) { return a > b ? b : a; }
+enum loss { LINEAR = 0, HUBER = 1, TUKEY = 2 };
+
+typedef struct {
+    int d, model, k, p;
+    int pj[3], pk[3]; /* off-diagonal pairs of the full model */
+    int npairs;
+    double tau;        /* isotropy prior width; <= 0 or not finite: off */
+    double log_gain0;  /* gain prior: ln(F/s); not finite: off */
+    double gain_sigma; /* gain prior width; 0: off */
+} layout;
+
+static int make_layout(layout *L, int d, int model) {
+    if (d < 2 || d > MAXD || model < SPHERE || model > FULL) return 0;
+    L->d = d;
+    L->model = model;
+    L->npairs = 0;
+    for (int j = 0; j < d; j++)
+        for (int k = j + 1; k < d; k++) {
+            L->pj[L->npairs] = j;
+            L->pk[L->npairs] = k;
+            L->npairs++;
+        }
+    L->k = model == SPHERE ? 1 : model == AXIS ? d : d + L->npairs;
+    L->p = d + L->k;
+    L->tau = 0.0;
+    L->log_gain0 = NAN;
+    L->gain_sigma = 0.0;
+    return 1;
+}
+
+/* M of the model's parameters m (geometric.matrix_of) */
+HOT void matrix_dm(int d, int model, const double *m, double M[MAXD][MAXD]) {
+    for (int j = 0; j < d; j++)
+        for (int k = 0; k < d; k++) M[j][k] = 0.0;
+    if (model == SPHERE) {
+        for (int j = 0; j < d; j++) M[j][j] = m[0];
+        return;
+    }
+    for (int j = 0; j < d; j++) M[j][j] = m[j];
+    if (model == FULL) {
+        int q = d;
+        for (int j = 0; j < d; j++)
+            for (int k = j + 1; k < d; k++, q++) M[j][k] = M[k][j] = m[q];
+    }
+}
+
+static void matrix_of(const layout *L, const double *m, double M[MAXD][MAXD]) { matrix_dm(L->d, L->model, m, M); }
+
+HOT void matvec(int d, double M[MAXD][MAXD], const double *a, double *out) {
+    for (int j = 0; j < d; j++) {
+        double s = M[j][0] * a[0];
+        for (int k = 1; k < d; k++) s += M[j][k] * a[k];
+        out[j] = s;
+    }
+}
+
+HOT double norm(int d, const double *a) {
+    double s = a[0] * a[0];
+    for (int j = 1; j < d; j++) s += a[j] * a[j];
+    return sqrt(s);
+}
+
+/* a^T E_p b for the model's basis (geometric._bilinear) */
+HOT void bilinear(int d, int model, const double *a, const double *b, double *out) {
+    if (model == SPHERE) {
+        double s = a[0] * b[0];
+        for (int j = 1; j < d; j++) s += a[j] * b[j];
+        out[0] = s;
+        return;
+    }
+    for (int j = 0; j < d; j++) out[j] = a[j] * b[j];
+    if (model == FULL) {
+        int q = d;
+        for (int j = 0; j < d; j++)
+            for (int k = j + 1; k < d; k++, q++) out[q] = a[j] * b[k] + a[k] * b[j];
+    }
+}
+
+/* the quantities of eq. (4) for one reading */
+typedef struct {
+    double e[MAXD], u[MAXD], Mu[MAXD];
+    double n, g, r;
+    double in, ig; /* 1/n and 1/g: products by reciprocals instead of divisions (a few ulps apart) */
+} surface;
+
+HOT void surface_of(int d, const double *b, double M[MAXD][MAXD], const double *x, surface *s) {
+    double y[MAXD];
+    for (int j = 0; j < d; j++) s->e[j] = x[j] - b[j];
+    matvec(d, M, s->e, y);
+    s->n = npmax(norm(d, y), 1e-12);
+    double in = 1.0 / s->n;
+    for (int j = 0; j < d; j++) s->u[j] = y[j] * in;
+    matvec(d, M, s->u, s->Mu);
+    s->g = npmax(norm(d, s->Mu), 1e-12);
+    s->ig = 1.0 / s->g;
+    s->in = in;
+    s->r = (s->n - 1.0) * s->ig;
+}
+
+/* the Jacobian row (5) of one reading */
+HOT void jacobian_row(int d, int model, double M[MAXD][MAXD], const surface *s, double *J) {
+    int k = model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2;
+    double V[MAXD], W[MAXD], T[MAXD], MT[MAXD], dn[MAXP], dg[MAXP], dg2[MAXP];
+    double ig = s->ig, in = s->in;
+    for (int j = 0; j < d; j++) V[j] = s->Mu[j] * ig;
+    matvec(d, M, V, W);
+    double wu = W[0] * s->u[0];
+    for (int j = 1; j < d; j++) wu += W[j] * s->u[j];
+    for (int j = 0; j < d; j++) T[j] = W[j] - wu * s->u[j];
+    matvec(d, M, T, MT);
+    double rg = s->r * ig;
+    for (int j = 0; j < d; j++) J[j] = (-s->Mu[j]) * ig + rg * (MT[j] * in);
+    for (int j = 0; j < d; j++) T[j] *= in;
+    bilinear(d, model, s->u, s->e, dn);
+    bilinear(d, model, V, s->u, dg);
+    bilinear(d, model, T, s->e, dg2);
+    for (int q = 0; q < k; q++) J[d + q] = dn[q] * ig - (dg[q] + dg2[q]) * rg;
+}
+
+HOT double rho(double t, int loss) {
+    double a = fabs(t);
+    if (loss == LINEAR) return 0.5 * t * t;
+    if (loss == HUBER) return a <= HUBER_C ? 0.5 * t * t : HUBER_C * a - 0.5 * HUBER_C * HUBER_C;
+    double s = npmin(a * (1.0 / TUKEY_C), 1.0), v = 1.0 - s * s;
+    return (TUKEY_C * TUKEY_C / 6.0) * (1.0 - v * v * v);
+}
+
+HOT double weight(double t, int loss) {
+    double a = fabs(t);
+    if (loss == LINEAR) return 1.0;
+    if (loss == HUBER) return a <= HUBER_C ? 1.0 : HUBER_C / npmax(a, 1e-300);
+    double s = a * (1.0 / TUKEY_C), v = 1.0 - s * s;
+    return s < 1.0 ? v * v : 0.0;
+}
+
+/* determinant and inverse of M (d = 2, 3) */
+static double det_inv(int d, double M[MAXD][MAXD], double Mi[MAXD][MAXD]) {
+    if (d == 2) {
+        double det = M[0][0] * M[1][1] - M[0][1] * M[1][0];
+        Mi[0][0] = M[1][1] / det;
+        Mi[1][1] = M[0][0] / det;
+        Mi[0][1] = -M[0][1] / det;
+        Mi[1][0] = -M[1][0] / det;
+        return det;
+    }
+    double c00 = M[1][1] * M[2][2] - M[1][2] * M[2][1];
+    double c01 = M[1][2] * M[2][0] - M[1][0] * M[2][2];
+    double c02 = M[1][0] * M[2][1] - M[1][1] * M[2][0];
+    double det = M[0][0] * c00 + M[0][1] * c01 + M[0][2] * c02;
+    Mi[0][0] = c00 / det;
+    Mi[1][0] = c01 / det;
+    Mi[2][0] = c02 / det;
+    Mi[0][1] = (M[0][2] * M[2][1] - M[0][1] * M[2][2]) / det;
+    Mi[1][1] = (M[0][0] * M[2][2] - M[0][2] * M[2][0]) / det;
+    Mi[2][1] = (M[0][1] * M[2][0] - M[0][0] * M[2][1]) / det;
+    Mi[0][2] = (M[0][1] * M[1][2] - M[0][2] * M[1][1]) / det;
+    Mi[1][2] = (M[0][2] * M[1][0] - M[0][0] * M[1][2]) / det;
+    Mi[2][2] = (M[0][0] * M[1][1] - M[0][1] * M[1][0]) / det;
+    return det;
+}
+
+static int iso_on(const layout *L) { return L->model != SPHERE && L->tau > 0 && isfinite(L->tau); }
+static int gain_on(const layout *L) { return L->gain_sigma != 0.0 && !isnan(L->log_gain0); }
+
+/* The prior rows (7, 8) and, when Jq is not NULL, their Jacobian (rows x p, row-major); returns
+ * the number of rows (geometric.prior_residuals). */
+static int prior_rows(const layout *L, const double *theta, double *q, double *Jq) {
+    int d = L->d, p = L->p, rows = 0;
+    double M[MAXD][MAXD];
+    matrix_of(L, theta + d, M);
+    if (iso_on(L)) {
+        double mbar = 0.0;
+        for (int j = 0; j < d; j++) mbar += M[j][j];
+        mbar /= d;
+        for (int j = 0; j < d; j++)
+            for (int k = j; k < d; k++) {
+                if (L->model == AXIS && j != k) continue;
+                double w = j == k ? 1.0 : sqrt(2.0), delta = j == k ? 1.0 : 0.0;
+                q[rows] = w * (M[j][k] / mbar - delta) / L->tau;
+                if (Jq) {
+                    double *row = Jq + rows * p;
+                    for (int a = 0; a < d; a++) row[a] = 0.0;
+                    for (int a = 0; a < L->k; a++) {
+                        /* E_a[j, k] and tr(E_a)/d */
+                        double Ejk, dmbar;
+                        if (a < d) {
+                            Ejk = (j == a && k == a) ? 1.0 : 0.0;
+                            dmbar = 1.0 / d;
+                        } else {
+                            int pa = L->pj[a - d], pb = L->pk[a - d];
+                            Ejk = ((j == pa && k == pb) || (j == pb && k == pa)) ? 1.0 : 0.0;
+                            dmbar = 0.0;
+                        }
+                        row[d + a] = (w * (Ejk / mbar - M[j][k] * dmbar / (mbar * mbar))) / L->tau;
+                    }
+                }
+                rows++;
+            }
+    }
+    if (gain_on(L)) {
+        double Mi[MAXD][MAXD];
+        double det = det_inv(d, M, Mi);
+        if (det > 0) {
+            q[rows] = (L->log_gain0 + log(det) / d) / L->gain_sigma;
+            if (Jq) {
+                double *row = Jq + rows * p;
+                for (int a = 0; a < d; a++) row[a] = 0.0;
+                for (int a = 0; a < L->k; a++) {
+                    double tr;
+                    if (L->model == SPHERE) {
+                        tr = 0.0;
+                        for (int j = 0; j < d; j++) tr += Mi[j][j];
+                    } else if (a < d) {
+                        tr = Mi[a][a];
+                    } else {
+                        int pa = L->pj[a - d], pb = L->pk[a - d];
+                        tr = Mi[pb][pa] + Mi[pa][pb];
+                    }
+                    row[d + a] = tr / d / L->gain_sigma;
+                }
+            }
+            rows++;
+        }
+    }
+    return rows;
+}
+
+static double prior_value(const layout *L, const double *theta) {
+    double q[MAXP + 1];
+    int rows = prior_rows(L, theta, q, NULL);
+    double v = 0.0;
+    for (int i = 0; i < rows; i++) v += q[i] * q[i];
+    return 0.5 * v;
+}
+
+/* the data part of the objective of eq. (3), for one (d, model) */
+HOT double data_objective(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss,
+                          double sigma) {
+    double M[MAXD][MAXD], x[MAXD], data = 0.0, isig = 1.0 / sigma;
+    surface s;
+    matrix_dm(d, model, theta + d, M);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        for (int j = 0; j < d; j++) x[j] = X[j * n + i];
+        surface_of(d, theta, M, x, &s);
+        data += rho(s.r * isig, loss);
+    }
+    return data;
+}
+
+/* sum_i a_i b_i over a block, in four interleaved partial sums (which the compiler turns into
+ * vector instructions; a single running sum cannot be reordered without -ffast-math) */
+HOT double dot(const double *a, const double *b, int m) {
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int i = 0;
+    for (; i + 4 <= m; i += 4) {
+        s0 += a[i] * b[i];
+        s1 += a[i + 1] * b[i + 1];
+        s2 += a[i + 2] * b[i + 2];
+        s3 += a[i + 3] * b[i + 3];
+    }
+    for (; i < m; i++) s0 += a[i] * b[i];
+    return (s0 + s1) + (s2 + s3);
+}
+
+enum { BLOCK = 64 }; /* readings whose Jacobian rows are held at once */
+
+/* the data part of A = J^T W J / sigma^2 and g = J^T W r / sigma^2 of eq. (3) (before the division
+ * by sigma^2), upper triangle of A: Jacobian rows of a block of readings, then the block's products */
+HOT void data_normal(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma,
+                     double A[MAXP][MAXP], double *g) {
+    int p = d + (model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2);
+    double M[MAXD][MAXD], x[MAXD], J[MAXP], isig = 1.0 / sigma;
+    double Jb[MAXP][BLOCK], JWb[MAXP][BLOCK], rb[BLOCK];
+    surface s;
+    matrix_dm(d, model, theta + d, M);
+    for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
+        int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
+        for (int i = 0; i < m; i++) {
+            for (int j = 0; j < d; j++) x[j] = X[j * n + i0 + i];
+            surface_of(d, theta, M, x, &s);
+            jacobian_row(d, model, M, &s, J);
+            double w = weight(s.r * isig, loss);
+            rb[i] = s.r;
+            for (int a = 0; a < p; a++) {
+                Jb[a][i] = J[a];
+                JWb[a][i] = J[a] * w;
+            }
+        }
+        for (int a = 0; a < p; a++) {
+            g[a] += dot(JWb[a], rb, m);
+            for (int b = a; b < p; b++) A[a][b] += dot(JWb[a], Jb[b], m);
+        }
+    }
+}
+
+#define DISPATCH(L, call)                                            \
+    ((L)->d == 3 ? ((L)->model == FULL ? call(3, FULL)               \
+                    : (L)->model == AXIS ? call(3, AXIS) : call(3, SPHERE)) \
+                 : ((L)->model == FULL ? call(2, FULL)               \
+                    : (L)->model == AXIS ? call(2, AXIS) : call(2, SPHERE)))
+
+/* objective of eq. (3) */
+static double objective(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma) {
+#define OBJ(d, model) data_objective(d, model, theta, X, n, loss, sigma)
+    double data = DISPATCH(L, OBJ);
+#undef OBJ
+    return data + prior_value(L, theta);
+}
+
+/* A = J^T W J / sigma^2 + Jq^T Jq and g = J^T W r / sigma^2 + Jq^T q, eq. (3) */
+static void normal_equations(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss,
+                             double sigma, double A[MAXP][MAXP], double *g) {
+    int p = L->p;
+    for (int a = 0; a < p; a++) {
+        g[a] = 0.0;
+        for (int b = 0; b < p; b++) A[a][b] = 0.0;
+    }
+#define NORMAL(d, model) (data_normal(d, model, theta, X, n, loss, sigma, A, g), 0)
+    (void)DISPATCH(L, NORMAL);
+#undef NORMAL
+    double s2 = sigma * sigma, q[MAXP + 1], Jq[(MAXP + 1) * MAXP];
+    int rows = prior_rows(L, theta, q, Jq);
+    for (int a = 0; a < p; a++) {
+        g[a] /= s2;
+        for (int b = a; b < p; b++) A[a][b] /= s2;
+        for (int i = 0; i < rows; i++) {
+            g[a] += Jq[i * p + a] * q[i];
+            for (int b = a; b < p; b++) A[a][b] += Jq[i * p + a] * Jq[i * p + b];
+        }
+        for (int b = 0; b < a; b++) A[a][b] = A[b][a];
+    }
+}
+
+/* H x = rhs by Gaussian elimination with partial pivoting; 0 when a pivot is exactly zero (where
+ * LAPACK's gesv, and so numpy.linalg.solve, reports a singular matrix) */
+static int solve(int p, double H[MAXP][MAXP], double *rhs, double *x) {
+    for (int c = 0; c < p; c++) {
+        int piv = c;
+        for (int r = c + 1; r < p; r++)
+            if (fabs(H[r][c]) > fabs(H[piv][c])) piv = r;
+        if (H[piv][c] == 0.0) return 0;
+        if (piv != c) {
+            for (int k = 0; k < p; k++) {
+                double t = H[c][k];
+                H[c][k] = H[piv][k];
+                H[piv][k] = t;
+            }
+            double t = rhs[c];
+            rhs[c] = rhs[piv];
+            rhs[piv] = t;
+        }
+        for (int r = c + 1; r < p; r++) {
+            double f = H[r][c] / H[c][c];
+            if (f == 0.0) continue;
+            for (int k = c; k < p; k++) H[r][k] -= f * H[c][k];
+            rhs[r] -= f * rhs[c];
+        }
+    }
+    for (int c = p - 1; c >= 0; c--) {
+        double s = rhs[c];
+        for (int k = c + 1; k < p; k++) s -= H[c][k] * x[k];
+        x[c] = s / H[c][c];
+    }
+    return 1;
+}
+
+static double vnorm(int p, const double *a) {
+    double s = 0.0;
+    for (int j = 0; j < p; j++) s += a[j] * a[j];
+    return sqrt(s);
+}
+
+/* geometric._lm: IRLS Levenberg-Marquardt at fixed sigma; theta updated in place */
+static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, int loss, double sigma, int max_iter,
+               double tol, double ftol, double *f_out, int *it_out, int *conv_out) {
+    int p = L->p, it = 0, converged = 0;
+    double lam = 1e-3, f = objective(L, theta, X, n, loss, sigma);
+    double A[MAXP][MAXP], H[MAXP][MAXP], g[MAXP], rhs[MAXP], step[MAXP], cand[MAXP], damp[MAXP];
+    for (it = 1; it <= max_iter; it++) {
+        normal_equations(L, theta, X, n, loss, sigma, A, g);
+        for (int a = 0; a < p; a++) damp[a] = npmax(A[a][a], 1e-12);
+        int improved = 0;
+        double f_new = 0.0;
+        for (int tries = 0; tries < 30; tries++) {
+            memcpy(H, A, sizeof H);
+            for (int a = 0; a < p; a++) {
+                H[a][a] += lam * damp[a];
+                rhs[a] = g[a];
+            }
+            if (!solve(p, H, rhs, step)) {
+                lam *= 10;
+                continue;
+            }
+            for (int a = 0; a < p; a++) {
+                step[a] = -step[a];
+                cand[a] = theta[a] + step[a];
+            }
+            f_new = objective(L, cand, X, n, loss, sigma);
+            if (isfinite(f_new) && f_new <= f) {
+                improved = 1;
+                break;
+            }
+            lam *= 10;
+        }
+        if (!improved) {
+            converged = 1; /* no step lowers the objective: a minimum to working precision */
+            break;
+        }
+        int small = vnorm(p, step) <= tol * (1.0 + vnorm(p, theta));
+        double f_old = f;
+        memcpy(theta, cand, sizeof(double) * p);
+        f = f_new;
+        lam = npmax(lam / 10, 1e-12);
+        if (small || (f_old - f) <= ftol * npmax(f_old, 1e-300)) {
+            converged = 1;
+            break;
+        }
+    }
+    if (it > max_iter) it = max_iter;
+    *f_out = f;
+    *it_out = it;
+    *conv_out = converged;
+}
+
+HOT void distances_dm(int d, int model, const double *theta, const double *X, Py_ssize_t n, double *r) {
+    double M[MAXD][MAXD], x[MAXD];
+    surface s;
+    matrix_dm(d, model, theta + d, M);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        for (int j = 0; j < d; j++) x[j] = X[j * n + i];
+        surface_of(d, theta, M, x, &s);
+        r[i] = s.r;
+    }
+}
+
+/* ---- Python interface ---- */
+
+static int get_problem(Py_buffer *theta, Py_buffer *X, int d, int model, layout *L, Py_ssize_t *n) {
+    if (!make_layout(L, d, model)) {
+        PyErr_Format(PyExc_ValueError, "d must be 2 or 3 and model 0, 1 or 2 (got d=%d, model=%d)", d, model);
+        return 0;
+    }
+    if (theta->len != (Py_ssize_t)sizeof(double) * L->p) {
+        PyErr_Format(PyExc_ValueError, "theta must hold %d float64 values", L->p);
+        return 0;
+    }
+    if (X->len % ((Py_ssize_t)sizeof(double) * d) != 0) {
+        PyErr_SetString(PyExc_ValueError, "X must be a contiguous (d, n) float64 array");
+        return 0;
+    }
+    *n = X->len / ((Py_ssize_t)sizeof(double) * d);
+    return 1;
+}
+
+static PyObject *py_lm(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer theta, X;
+    int d, model, loss, max_iter;
+    double sigma, tau, log_gain0, gain_sigma, tol, ftol;
+    if (!PyArg_ParseTuple(args, "w*y*iiiddddidd", &theta, &X, &d, &model, &loss, &sigma, &tau, &log_gain0,
+                          &gain_sigma, &max_iter, &tol, &ftol))
+        return NULL;
+    layout L;
+    Py_ssize_t n = 0;
+    PyObject *out = NULL;
+    if (get_problem(&theta, &X, d, model, &L, &n)) {
+        if (loss < LINEAR || loss > TUKEY) {
+            PyErr_Format(PyExc_ValueError, "loss must be 0, 1 or 2 (got %d)", loss);
+        } else {
+            L.tau = tau;
+            L.log_gain0 = log_gain0;
+            L.gain_sigma = gain_sigma;
+            double f = 0.0;
+            int it = 0, conv = 0;
+            Py_BEGIN_ALLOW_THREADS
+            lm(&L, (double *)theta.buf, (const double *)X.buf, n, loss, sigma, max_iter, tol, ftol, &f, &it, &conv);
+            Py_END_ALLOW_THREADS
+            out = Py_BuildValue("(diO)", f, it, conv ? Py_True : Py_False);
+        }
+    }
+    PyBuffer_Release(&theta);
+    PyBuffer_Release(&X);
+    return out;
+}
+
+static PyObject *py_distances(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer theta, X, out;
+    int d, model;
+    if (!PyArg_ParseTuple(args, "y*y*iiw*", &theta, &X, &d, &model, &out)) return NULL;
+    layout L;
+    Py_ssize_t n = 0;
+    int ok = get_problem(&theta, &X, d, model, &L, &n);
+    if (ok && out.len != (Py_ssize_t)sizeof(double) * n) {
+        PyErr_SetString(PyExc_ValueError, "out must hold n float64 values");
+        ok = 0;
+    }
+    if (ok) {
+        const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
+        double *r = (double *)out.buf;
+        Py_BEGIN_ALLOW_THREADS
+#define DIST(dd, model) (distances_dm(dd, model, th, x, n, r), 0)
+        (void)DISPATCH(&L, DIST);
+#undef DIST
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&theta);
+    PyBuffer_Release(&X);
+    PyBuffer_Release(&out);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"lm", py_lm, METH_VARARGS,
+     "lm(theta, X, d, model, loss, sigma, tau, log_gain0, gain_sigma, max_iter, tol, ftol) -> (f, iterations, "
+     "converged): geometric._lm on columns X (d, n); theta (float64, writable) is updated in place. tau <= 0 or "
+     "nan: no isotropy prior; log_gain0 nan or gain_sigma 0: no gain prior."},
+    {"distances", py_distances, METH_VARARGS,
+     "distances(theta, X, d, model, out): the distances (4) of columns X (d, n) written to out (n float64)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kernels",
+                                    "Compiled inner loop of spherecal.fit.geometric (see _kernels.c).", -1, methods,
+                                    NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&module); }

@@ -1,0 +1,168 @@
+"""The compiled inner loop (src/spherecal/fit/_kernels.c) against the numpy path it replaces.
+
+Both implementations run on the same problems: every model in 2 and 3 dimensions, every loss, with
+and without the isotropy and gain priors, from good and bad starts, and through the whole fit. The
+numpy path is the reference; the compiled one multiplies by reciprocals where numpy divides and sums
+in another order, so the two agree to rounding, not bit for bit.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+import spherecal
+from spherecal.fit import geometric
+from spherecal.simulate import simulate
+
+kernels = geometric._kernels
+needs_kernels = pytest.mark.skipif(kernels is None and os.environ.get("CI") != "true",
+                                   reason="the compiled kernels were not built (no C compiler at install)")
+
+
+def test_ci_builds_the_compiled_kernels():
+    """Under CI the extension must have been built: otherwise every figure of bench/speed.py is the
+    fallback's (SPHERECAL_NO_KERNELS selects the numpy path on purpose)."""
+    if os.environ.get("CI") != "true":
+        pytest.skip("only checked under CI=true")
+    if os.environ.get("SPHERECAL_NO_KERNELS"):
+        pytest.skip("numpy path requested")
+    assert geometric.KERNELS == "compiled", "src/spherecal/fit/_kernels.c was not built by pip install"
+
+
+@pytest.fixture
+def numpy_path(monkeypatch):
+    """Run the block with the numpy implementation."""
+    def use(on: bool):
+        monkeypatch.setattr(geometric, "_kernels", None if on else kernels)
+    return use
+
+
+def _problem(rng, d, model, outliers=0.0):
+    n = 400
+    v = rng.normal(size=(n, d))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    A = np.eye(d) + 0.05 * rng.normal(size=(d, d))
+    x = v @ np.linalg.inv(0.5 * (A + A.T)).T + 0.1 * rng.normal(size=d) + 0.003 * rng.normal(size=(n, d))
+    k = int(outliers * n)
+    x[:k] *= 1.6
+    M0 = np.eye(d) * (1.0 + 0.02 * rng.normal())
+    theta0 = np.concatenate([0.02 * rng.normal(size=d), geometric.params_of(model, d, M0)])
+    return x, theta0
+
+
+PRIORS = [None, 0.1, geometric.Prior(tau=0.1, log_gain0=0.05, gain_sigma=0.02), geometric.Prior(tau=None, log_gain0=-0.1,
+                                                                                                 gain_sigma=0.5)]
+
+
+@needs_kernels
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("model", geometric.MODELS)
+@pytest.mark.parametrize("loss", ["linear", "huber", "tukey"])
+@pytest.mark.parametrize("prior", range(len(PRIORS)))
+def test_lm_matches_numpy(d, model, loss, prior, numpy_path):
+    rng = np.random.default_rng([d, len(model), len(loss), prior])
+    x, theta0 = _problem(rng, d, model, outliers=0.1 if loss != "linear" else 0.0)
+    sigma = 0.01
+    out = {}
+    for name, on in (("numpy", True), ("compiled", False)):
+        numpy_path(on)
+        out[name] = geometric._lm(x, model, theta0.copy(), loss, sigma, PRIORS[prior], 100, 1e-12, 1e-15)
+    (tn, fn, itn, cn), (tc, fc, itc, cc) = out["numpy"], out["compiled"]
+    # theta in normalised coordinates (radius 1): the two stop within rounding of the same optimum
+    # (a Huber objective is flat to 1e-15 over ~1e-9 of theta near it)
+    np.testing.assert_allclose(tc, tn, rtol=0, atol=1e-7)
+    assert fc == pytest.approx(fn, rel=1e-8, abs=1e-12)
+    assert abs(itc - itn) <= 2
+    assert cc == cn or max(itc, itn) == 100  # converging on the last allowed iteration or not: rounding
+
+
+@needs_kernels
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("model", geometric.MODELS)
+def test_distances_match_numpy(d, model, numpy_path):
+    rng = np.random.default_rng([d, len(model)])
+    x, theta0 = _problem(rng, d, model)
+    X = geometric._columns(x)
+    numpy_path(True)
+    ref = geometric.distances_of_columns(theta0, X, model)
+    numpy_path(False)
+    got = geometric.distances_of_columns(theta0, X, model)
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-15)
+
+
+@needs_kernels
+@pytest.mark.parametrize("bad", ["nan", "inf", "singular"])
+def test_lm_degenerate_starts_match_numpy(bad, numpy_path):
+    """A start the objective cannot be evaluated at: both stop at once, with the same flags."""
+    rng = np.random.default_rng(7)
+    x, theta0 = _problem(rng, 3, "full")
+    theta0 = theta0.copy()
+    if bad == "nan":
+        theta0[4] = np.nan
+    elif bad == "inf":
+        theta0[0] = np.inf
+    else:
+        theta0[3:] = 0.0  # M = 0: every distance -1/1e-12
+    out = {}
+    for name, on in (("numpy", True), ("compiled", False)):
+        numpy_path(on)
+        out[name] = geometric._lm(x, "full", theta0.copy(), "tukey", 0.01, 0.1, 100, 1e-12, 1e-15)
+    (tn, fn, itn, cn), (tc, fc, itc, cc) = out["numpy"], out["compiled"]
+    np.testing.assert_array_equal(np.isfinite(tc), np.isfinite(tn))
+    np.testing.assert_allclose(tc[np.isfinite(tc)], tn[np.isfinite(tn)], atol=1e-9)
+    assert (itc, cc) == (itn, cn)
+    assert (np.isnan(fc) and np.isnan(fn)) or fc == pytest.approx(fn, rel=1e-9)
+
+
+@needs_kernels
+@pytest.mark.parametrize("case", ["full sphere", "outliers", "partial", "planar"])
+def test_whole_fit_matches_numpy(case, numpy_path):
+    """Every stage that uses the kernels, through the public fit: the same calibration and figures."""
+    kw = dict(n=1500, seed=3, scale=(1.05, 0.97, 1.01), cross=(0.02, -0.01, 0.01), offset=(0.2, -0.1, 0.05))
+    kw.update({"outliers": dict(outliers=0.05), "partial": dict(coverage="cap", cap_angle=70.0),
+               "planar": dict(coverage="yaw")}.get(case, {}))
+    x = simulate(**kw).raw
+    cals = {}
+    for name, on in (("numpy", True), ("compiled", False)):
+        numpy_path(on)
+        cals[name] = spherecal.fit(x, checks=False)
+    a, b = cals["numpy"], cals["compiled"]
+    assert a.model == b.model
+    field = a.field
+    np.testing.assert_allclose(b.offset, a.offset, atol=1e-7 * field)
+    np.testing.assert_allclose(b.matrix * b.field, a.matrix * a.field, atol=1e-7)
+    assert b.quality.n_outliers == a.quality.n_outliers
+    assert b.quality.residual_rms_percent == pytest.approx(a.quality.residual_rms_percent, rel=1e-6)
+
+
+@needs_kernels
+def test_kernels_refuse_bad_buffers():
+    X = np.zeros((3, 10))
+    out = np.empty(10)
+    with pytest.raises(ValueError, match="theta must hold 9"):
+        kernels.lm(np.zeros(4), X, 3, 2, 0, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)
+    with pytest.raises(ValueError, match="d must be 2 or 3"):
+        kernels.distances(np.zeros(9), X, 4, 2, out)
+    with pytest.raises(ValueError, match="loss must be"):
+        kernels.lm(np.zeros(9), X, 3, 2, 7, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)
+    with pytest.raises(ValueError, match="out must hold"):
+        kernels.distances(np.zeros(9), X, 3, 2, np.empty(3))
+    with pytest.raises((TypeError, BufferError, ValueError)):
+        kernels.lm(np.zeros(9), X.T, 3, 2, 0, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)  # not C-contiguous
+    ro = np.zeros(9)
+    ro.setflags(write=False)
+    with pytest.raises((TypeError, BufferError, ValueError)):
+        kernels.lm(ro, X, 3, 2, 0, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)  # theta must be writable
+
+
+def test_numpy_path_on_request(tmp_path):
+    """SPHERECAL_NO_KERNELS=1 selects the numpy path (the reference the benchmarks compare with)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", "from spherecal.fit import geometric; print(geometric.KERNELS)"],
+                       capture_output=True, text=True, env={**os.environ, "SPHERECAL_NO_KERNELS": "1"})
+    assert r.stdout.strip() == "numpy"
