@@ -82,77 +82,6 @@ HOT void matrix_dm(int d, int model, const double *m, double M[MAXD][MAXD]) {
 
 static void matrix_of(const layout *L, const double *m, double M[MAXD][MAXD]) { matrix_dm(L->d, L->model, m, M); }
 
-HOT void matvec(int d, double M[MAXD][MAXD], const double *a, double *out) {
-    for (int j = 0; j < d; j++) {
-        double s = M[j][0] * a[0];
-        for (int k = 1; k < d; k++) s += M[j][k] * a[k];
-        out[j] = s;
-    }
-}
-
-HOT double norm(int d, const double *a) {
-    double s = a[0] * a[0];
-    for (int j = 1; j < d; j++) s += a[j] * a[j];
-    return sqrt(s);
-}
-
-/* a^T E_p b for the model's basis (geometric._bilinear) */
-HOT void bilinear(int d, int model, const double *a, const double *b, double *out) {
-    if (model == SPHERE) {
-        double s = a[0] * b[0];
-        for (int j = 1; j < d; j++) s += a[j] * b[j];
-        out[0] = s;
-        return;
-    }
-    for (int j = 0; j < d; j++) out[j] = a[j] * b[j];
-    if (model == FULL) {
-        int q = d;
-        for (int j = 0; j < d; j++)
-            for (int k = j + 1; k < d; k++, q++) out[q] = a[j] * b[k] + a[k] * b[j];
-    }
-}
-
-/* the quantities of eq. (4) for one reading */
-typedef struct {
-    double e[MAXD], u[MAXD], Mu[MAXD];
-    double n, g, r;
-    double in, ig; /* 1/n and 1/g: products by reciprocals instead of divisions (a few ulps apart) */
-} surface;
-
-HOT void surface_of(int d, const double *b, double M[MAXD][MAXD], const double *x, surface *s) {
-    double y[MAXD];
-    for (int j = 0; j < d; j++) s->e[j] = x[j] - b[j];
-    matvec(d, M, s->e, y);
-    s->n = npmax(norm(d, y), 1e-12);
-    double in = 1.0 / s->n;
-    for (int j = 0; j < d; j++) s->u[j] = y[j] * in;
-    matvec(d, M, s->u, s->Mu);
-    s->g = npmax(norm(d, s->Mu), 1e-12);
-    s->ig = 1.0 / s->g;
-    s->in = in;
-    s->r = (s->n - 1.0) * s->ig;
-}
-
-/* the Jacobian row (5) of one reading */
-HOT void jacobian_row(int d, int model, double M[MAXD][MAXD], const surface *s, double *J) {
-    int k = model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2;
-    double V[MAXD], W[MAXD], T[MAXD], MT[MAXD], dn[MAXP], dg[MAXP], dg2[MAXP];
-    double ig = s->ig, in = s->in;
-    for (int j = 0; j < d; j++) V[j] = s->Mu[j] * ig;
-    matvec(d, M, V, W);
-    double wu = W[0] * s->u[0];
-    for (int j = 1; j < d; j++) wu += W[j] * s->u[j];
-    for (int j = 0; j < d; j++) T[j] = W[j] - wu * s->u[j];
-    matvec(d, M, T, MT);
-    double rg = s->r * ig;
-    for (int j = 0; j < d; j++) J[j] = (-s->Mu[j]) * ig + rg * (MT[j] * in);
-    for (int j = 0; j < d; j++) T[j] *= in;
-    bilinear(d, model, s->u, s->e, dn);
-    bilinear(d, model, V, s->u, dg);
-    bilinear(d, model, T, s->e, dg2);
-    for (int q = 0; q < k; q++) J[d + q] = dn[q] * ig - (dg[q] + dg2[q]) * rg;
-}
-
 HOT double rho(double t, int loss) {
     double a = fabs(t);
     if (loss == LINEAR) return 0.5 * t * t;
@@ -269,18 +198,96 @@ static double prior_value(const layout *L, const double *theta) {
     return 0.5 * v;
 }
 
-/* the data part of the objective of eq. (3), for one (d, model) */
-HOT double data_objective(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss,
-                          double sigma) {
-    double M[MAXD][MAXD], x[MAXD], data = 0.0, isig = 1.0 / sigma;
-    surface s;
-    matrix_dm(d, model, theta + d, M);
-    for (Py_ssize_t i = 0; i < n; i++) {
-        for (int j = 0; j < d; j++) x[j] = X[j * n + i];
-        surface_of(d, theta, M, x, &s);
-        data += rho(s.r * isig, loss);
+/* Readings are processed in blocks of BLOCK, each quantity of eqs. (4) and (5) as an array over the
+ * block: every loop below is straight-line code over i, which the compiler turns into vector
+ * instructions (numpy's speed on each operation without its passes over memory). */
+enum { BLOCK = 64 };
+
+typedef struct {
+    double e[MAXD][BLOCK], u[MAXD][BLOCK], Mu[MAXD][BLOCK];
+    double in[BLOCK], ig[BLOCK], r[BLOCK]; /* 1/n, 1/g (products by reciprocals instead of divisions) */
+} block;
+
+/* out[j][i] = sum_k M[j][k] a[k][i] over a block: each j one loop over i (d is a constant where this
+ * is inlined, so the sum over k is unrolled) */
+HOT void block_matvec(int d, double M[MAXD][MAXD], double a[MAXD][BLOCK], int m, double out[MAXD][BLOCK]) {
+    for (int j = 0; j < d; j++) {
+        double m0 = M[j][0], m1 = M[j][1], m2 = d == 3 ? M[j][2] : 0.0;
+        if (d == 3)
+            for (int i = 0; i < m; i++) out[j][i] = m0 * a[0][i] + m1 * a[1][i] + m2 * a[2][i];
+        else
+            for (int i = 0; i < m; i++) out[j][i] = m0 * a[0][i] + m1 * a[1][i];
     }
-    return data;
+}
+
+/* sum_j a[j][i] b[j][i] */
+HOT void block_inner(int d, double a[MAXD][BLOCK], double b[MAXD][BLOCK], int m, double *out) {
+    if (d == 3)
+        for (int i = 0; i < m; i++) out[i] = a[0][i] * b[0][i] + a[1][i] * b[1][i] + a[2][i] * b[2][i];
+    else
+        for (int i = 0; i < m; i++) out[i] = a[0][i] * b[0][i] + a[1][i] * b[1][i];
+}
+
+/* the model's a^T E_p b over a block (bilinear above): out[q][i] */
+HOT void block_bilinear(int d, int model, double a[MAXD][BLOCK], double b[MAXD][BLOCK], int m,
+                        double out[MAXP][BLOCK]) {
+    if (model == SPHERE) {
+        block_inner(d, a, b, m, out[0]);
+        return;
+    }
+    for (int j = 0; j < d; j++)
+        for (int i = 0; i < m; i++) out[j][i] = a[j][i] * b[j][i];
+    if (model == FULL) {
+        int q = d;
+        for (int j = 0; j < d; j++)
+            for (int k = j + 1; k < d; k++, q++)
+                for (int i = 0; i < m; i++) out[q][i] = a[j][i] * b[k][i] + a[k][i] * b[j][i];
+    }
+}
+
+/* eq. (4) for readings i0 .. i0 + m - 1 */
+HOT void block_surface(int d, const double *b, double M[MAXD][MAXD], const double *X, Py_ssize_t n, Py_ssize_t i0,
+                       int m, block *B) {
+    double y[MAXD][BLOCK], t[BLOCK];
+    for (int j = 0; j < d; j++)
+        for (int i = 0; i < m; i++) B->e[j][i] = X[j * n + i0 + i] - b[j];
+    block_matvec(d, M, B->e, m, y);
+    block_inner(d, y, y, m, t);
+    for (int i = 0; i < m; i++) {
+        t[i] = npmax(sqrt(t[i]), 1e-12); /* n */
+        B->in[i] = 1.0 / t[i];
+    }
+    for (int j = 0; j < d; j++)
+        for (int i = 0; i < m; i++) B->u[j][i] = y[j][i] * B->in[i];
+    block_matvec(d, M, B->u, m, B->Mu);
+    block_inner(d, B->Mu, B->Mu, m, B->ig);
+    for (int i = 0; i < m; i++) {
+        B->ig[i] = 1.0 / npmax(sqrt(B->ig[i]), 1e-12);
+        B->r[i] = (t[i] - 1.0) * B->ig[i];
+    }
+}
+
+/* the Jacobian (5) of the block's readings: J[a][i] */
+HOT void block_jacobian(int d, int model, double M[MAXD][MAXD], block *B, int m, double J[MAXP][BLOCK]) {
+    int k = model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2;
+    double V[MAXD][BLOCK], W[MAXD][BLOCK], T[MAXD][BLOCK], rg[BLOCK], wu[BLOCK], dg[MAXP][BLOCK], dg2[MAXP][BLOCK];
+    for (int j = 0; j < d; j++)
+        for (int i = 0; i < m; i++) V[j][i] = B->Mu[j][i] * B->ig[i];
+    for (int i = 0; i < m; i++) rg[i] = B->r[i] * B->ig[i];
+    block_matvec(d, M, V, m, W);
+    block_inner(d, W, B->u, m, wu);
+    for (int j = 0; j < d; j++)
+        for (int i = 0; i < m; i++) T[j][i] = W[j][i] - wu[i] * B->u[j][i];
+    block_matvec(d, M, T, m, W); /* W = M T */
+    for (int j = 0; j < d; j++)
+        for (int i = 0; i < m; i++) J[j][i] = (-B->Mu[j][i]) * B->ig[i] + rg[i] * (W[j][i] * B->in[i]);
+    for (int j = 0; j < d; j++)
+        for (int i = 0; i < m; i++) T[j][i] *= B->in[i];
+    block_bilinear(d, model, B->u, B->e, m, J + d);
+    block_bilinear(d, model, V, B->u, m, dg);
+    block_bilinear(d, model, T, B->e, m, dg2);
+    for (int q = 0; q < k; q++)
+        for (int i = 0; i < m; i++) J[d + q][i] = J[d + q][i] * B->ig[i] - (dg[q][i] + dg2[q][i]) * rg[i];
 }
 
 /* sum_i a_i b_i over a block, in four interleaved partial sums (which the compiler turns into
@@ -298,34 +305,83 @@ HOT double dot(const double *a, const double *b, int m) {
     return (s0 + s1) + (s2 + s3);
 }
 
-enum { BLOCK = 64 }; /* readings whose Jacobian rows are held at once */
+HOT double sum(const double *a, int m) {
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int i = 0;
+    for (; i + 4 <= m; i += 4) {
+        s0 += a[i];
+        s1 += a[i + 1];
+        s2 += a[i + 2];
+        s3 += a[i + 3];
+    }
+    for (; i < m; i++) s0 += a[i];
+    return (s0 + s1) + (s2 + s3);
+}
 
-/* the data part of A = J^T W J / sigma^2 and g = J^T W r / sigma^2 of eq. (3) (before the division
- * by sigma^2), upper triangle of A: Jacobian rows of a block of readings, then the block's products */
-HOT void data_normal(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma,
-                     double A[MAXP][MAXP], double *g) {
-    int p = d + (model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2);
-    double M[MAXD][MAXD], x[MAXD], J[MAXP], isig = 1.0 / sigma;
-    double Jb[MAXP][BLOCK], JWb[MAXP][BLOCK], rb[BLOCK];
-    surface s;
+/* rho (or, with weights, rho'(t)/t) of t = r_i / sigma over a block, one loop per loss */
+HOT void block_loss(int loss, int want_weights, const double *r, double isig, int m, double *out) {
+    if (want_weights) {
+        if (loss == LINEAR)
+            for (int i = 0; i < m; i++) out[i] = 1.0;
+        else if (loss == HUBER)
+            for (int i = 0; i < m; i++) out[i] = weight(r[i] * isig, HUBER);
+        else
+            for (int i = 0; i < m; i++) out[i] = weight(r[i] * isig, TUKEY);
+    } else {
+        if (loss == LINEAR)
+            for (int i = 0; i < m; i++) out[i] = rho(r[i] * isig, LINEAR);
+        else if (loss == HUBER)
+            for (int i = 0; i < m; i++) out[i] = rho(r[i] * isig, HUBER);
+        else
+            for (int i = 0; i < m; i++) out[i] = rho(r[i] * isig, TUKEY);
+    }
+}
+
+/* the data part of the objective of eq. (3), for one (d, model) */
+HOT double data_objective(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss,
+                          double sigma) {
+    double M[MAXD][MAXD], rh[BLOCK], data = 0.0, isig = 1.0 / sigma;
+    block B;
     matrix_dm(d, model, theta + d, M);
     for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
         int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
-        for (int i = 0; i < m; i++) {
-            for (int j = 0; j < d; j++) x[j] = X[j * n + i0 + i];
-            surface_of(d, theta, M, x, &s);
-            jacobian_row(d, model, M, &s, J);
-            double w = weight(s.r * isig, loss);
-            rb[i] = s.r;
-            for (int a = 0; a < p; a++) {
-                Jb[a][i] = J[a];
-                JWb[a][i] = J[a] * w;
-            }
-        }
+        block_surface(d, theta, M, X, n, i0, m, &B);
+        block_loss(loss, 0, B.r, isig, m, rh);
+        data += sum(rh, m);
+    }
+    return data;
+}
+
+/* the data part of A = J^T W J / sigma^2 and g = J^T W r / sigma^2 of eq. (3) (before the division
+ * by sigma^2), upper triangle of A */
+HOT void data_normal(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma,
+                     double A[MAXP][MAXP], double *g) {
+    int p = d + (model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2);
+    double M[MAXD][MAXD], J[MAXP][BLOCK], JW[MAXP][BLOCK], w[BLOCK], isig = 1.0 / sigma;
+    block B;
+    matrix_dm(d, model, theta + d, M);
+    for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
+        int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
+        block_surface(d, theta, M, X, n, i0, m, &B);
+        block_jacobian(d, model, M, &B, m, J);
+        block_loss(loss, 1, B.r, isig, m, w);
+        for (int a = 0; a < p; a++)
+            for (int i = 0; i < m; i++) JW[a][i] = J[a][i] * w[i];
         for (int a = 0; a < p; a++) {
-            g[a] += dot(JWb[a], rb, m);
-            for (int b = a; b < p; b++) A[a][b] += dot(JWb[a], Jb[b], m);
+            g[a] += dot(JW[a], B.r, m);
+            for (int c = a; c < p; c++) A[a][c] += dot(JW[a], J[c], m);
         }
+    }
+}
+
+HOT void distances_dm(int d, int model, const double *theta, const double *X, Py_ssize_t n, double *r) {
+    double M[MAXD][MAXD];
+    block B;
+    matrix_dm(d, model, theta + d, M);
+    for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
+        int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
+        block_surface(d, theta, M, X, n, i0, m, &B);
+        memcpy(r + i0, B.r, sizeof(double) * m);
     }
 }
 
@@ -456,17 +512,6 @@ static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, in
     *f_out = f;
     *it_out = it;
     *conv_out = converged;
-}
-
-HOT void distances_dm(int d, int model, const double *theta, const double *X, Py_ssize_t n, double *r) {
-    double M[MAXD][MAXD], x[MAXD];
-    surface s;
-    matrix_dm(d, model, theta + d, M);
-    for (Py_ssize_t i = 0; i < n; i++) {
-        for (int j = 0; j < d; j++) x[j] = X[j * n + i];
-        surface_of(d, theta, M, x, &s);
-        r[i] = s.r;
-    }
 }
 
 /* ---- Python interface ---- */

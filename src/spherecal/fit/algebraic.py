@@ -148,8 +148,10 @@ def als_noise_variance(S: np.ndarray) -> tuple[float, np.ndarray]:
 
     lambda_min decreases through zero at the root; it is found by Newton steps on
     lambda_min(s2), whose derivative is v^T (Psi1 + 2 s2 Psi2) v for the eigenvector v, kept inside a
-    bisection bracket (a step that leaves the bracket or does not shrink it is a bisection), to a
-    bracket of 1e-15. Returns (sigma2, psi(sigma2)). If psi never turns singular below s2 = 0.25
+    bisection bracket (a step that leaves the bracket is a bisection), to a bracket of 1e-15 or
+    until lambda_min is zero to working precision (``|lambda_min| <= 1e-13 max|lambda|``: below that
+    its value is the rounding of the eigensolver, and bisecting on its sign only wanders within
+    1e-13 of the root). Returns (sigma2, psi(sigma2)). If psi never turns singular below s2 = 0.25
     (noise half the radius: nonsense for a sensor), returns (0, S).
     """
     p0, p1, p2 = als_polynomial(S)
@@ -157,18 +159,21 @@ def als_noise_variance(S: np.ndarray) -> tuple[float, np.ndarray]:
     def lam(s2):
         w, V = np.linalg.eigh(p0 + s2 * p1 + s2 * s2 * p2)
         v = V[:, 0]
-        return w[0], float(v @ (p1 + 2 * s2 * p2) @ v)
+        return w[0], float(v @ (p1 + 2 * s2 * p2) @ v), max(abs(w[0]), abs(w[-1]))
 
     lo, hi = 0.0, 0.25
     if lam(hi)[0] > 0:
         return 0.0, S
     s2 = 0.5 * (lo + hi)
     for _ in range(100):
-        f, df = lam(s2)
+        f, df, scale = lam(s2)
         if f > 0:
             lo = s2
         else:
             hi = s2
+        if abs(f) <= 1e-13 * scale:
+            lo = s2  # a root to working precision
+            break
         if hi - lo <= 1e-15 * max(hi, 1e-300):
             break
         nxt = s2 - f / df if df < 0 else -1.0
