@@ -166,3 +166,20 @@ def test_numpy_path_on_request(tmp_path):
     r = subprocess.run([sys.executable, "-c", "from spherecal.fit import geometric; print(geometric.KERNELS)"],
                        capture_output=True, text=True, env={**os.environ, "SPHERECAL_NO_KERNELS": "1"})
     assert r.stdout.strip() == "numpy"
+
+
+def test_median_is_numpys():
+    """geometric.median (robust_sigma's) returns numpy.median's value, NaN included."""
+    rng = np.random.default_rng(0)
+    for n in [*range(1, 30), 1499, 1500]:
+        for t in range(8):
+            a = rng.normal(size=n)
+            if t == 1:
+                a = np.round(a, 1)  # ties
+            if t == 2:
+                a[rng.integers(n, size=2)] = np.nan
+            if t == 3:
+                a[:] = np.inf
+            want, got = float(np.median(a)), geometric.median(a)
+            assert (np.isnan(want) and np.isnan(got)) or want == got, (n, t, want, got)
+    assert np.isnan(geometric.median(np.zeros(0)))

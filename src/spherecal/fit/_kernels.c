@@ -514,6 +514,21 @@ static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, in
     *conv_out = converged;
 }
 
+/* the distances (4) and their Jacobian (5) of every reading: r (n), J (p, n) row-major */
+HOT void jacobian_dm(int d, int model, const double *theta, const double *X, Py_ssize_t n, double *r, double *Jout) {
+    int p = d + (model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2);
+    double M[MAXD][MAXD], J[MAXP][BLOCK];
+    block B;
+    matrix_dm(d, model, theta + d, M);
+    for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
+        int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
+        block_surface(d, theta, M, X, n, i0, m, &B);
+        block_jacobian(d, model, M, &B, m, J);
+        memcpy(r + i0, B.r, sizeof(double) * m);
+        for (int a = 0; a < p; a++) memcpy(Jout + a * n + i0, J[a], sizeof(double) * m);
+    }
+}
+
 /* ---- Python interface ---- */
 
 static int get_problem(Py_buffer *theta, Py_buffer *X, int d, int model, layout *L, Py_ssize_t *n) {
@@ -592,7 +607,39 @@ static PyObject *py_distances(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+static PyObject *py_jacobian(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer theta, X, r, J;
+    int d, model;
+    if (!PyArg_ParseTuple(args, "y*y*iiw*w*", &theta, &X, &d, &model, &r, &J)) return NULL;
+    layout L;
+    Py_ssize_t n = 0;
+    int ok = get_problem(&theta, &X, d, model, &L, &n);
+    if (ok && (r.len != (Py_ssize_t)sizeof(double) * n || J.len != (Py_ssize_t)sizeof(double) * n * L.p)) {
+        PyErr_SetString(PyExc_ValueError, "r must hold n and J p * n float64 values");
+        ok = 0;
+    }
+    if (ok) {
+        const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
+        double *rr = (double *)r.buf, *JJ = (double *)J.buf;
+        Py_BEGIN_ALLOW_THREADS
+#define JAC(dd, model) (jacobian_dm(dd, model, th, x, n, rr, JJ), 0)
+        (void)DISPATCH(&L, JAC);
+#undef JAC
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&theta);
+    PyBuffer_Release(&X);
+    PyBuffer_Release(&r);
+    PyBuffer_Release(&J);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"jacobian", py_jacobian, METH_VARARGS,
+     "jacobian(theta, X, d, model, r, J): the distances (4) of columns X (d, n) into r (n float64) and their "
+     "Jacobian (5) into J (p x n float64, C order)."},
     {"lm", py_lm, METH_VARARGS,
      "lm(theta, X, d, model, loss, sigma, tau, log_gain0, gain_sigma, max_iter, tol, ftol) -> (f, iterations, "
      "converged): geometric._lm on columns X (d, n); theta (float64, writable) is updated in place. tau <= 0 or "

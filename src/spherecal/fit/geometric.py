@@ -267,6 +267,11 @@ def _jacobian_of(surface: tuple, model: str) -> np.ndarray:
 
 def _distance_jacobian_cols(theta: np.ndarray, X: np.ndarray, model: str):
     """Distances (4) and their Jacobian (5) of readings given as columns X (d, n): (r (n,), J (p, n))."""
+    if _compiled(X):
+        r = np.empty(X.shape[1])
+        J = np.empty((n_params(model, len(X)), X.shape[1]))
+        _kernels.jacobian(np.ascontiguousarray(theta, dtype=float), X, len(X), _MODEL_CODE[model], r, J)
+        return r, J
     surface = _surface(theta, X, model)
     return surface[0], _jacobian_of(surface, model)
 
@@ -371,7 +376,24 @@ def robust_sigma(r: np.ndarray, floor: float = 1e-9) -> float:
     """1.4826 * median(|r|): the noise level of residuals centred on zero."""
     if len(r) == 0:
         return floor
-    return max(MAD_TO_SIGMA * float(np.median(np.abs(r))), floor)
+    return max(MAD_TO_SIGMA * median(np.abs(r)), floor)
+
+
+def median(a: np.ndarray) -> float:
+    """``numpy.median`` of a 1-D array (the same value: the middle element, or the mean of the two
+    middle ones), from one partition, without numpy.median's general machinery (several times the
+    cost on a few thousand values); NaN if any value is NaN."""
+    n = len(a)
+    if n == 0:
+        return float("nan")
+    k = n // 2
+    if n % 2:
+        part = np.partition(a, k)
+        mid = float(part[k])
+    else:
+        part = np.partition(a, (k - 1, k))
+        mid = float((part[k - 1] + part[k]) / 2.0)
+    return float("nan") if np.isnan(part[k:]).any() else mid  # a partition puts NaNs after the k-th
 
 
 def correlation_time(r: np.ndarray, cutoff: float = 0.05) -> float:
