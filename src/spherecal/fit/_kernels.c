@@ -30,6 +30,14 @@ enum model { SPHERE = 0, AXIS = 1, FULL = 2 };
 #else
 #define HOT static inline
 #endif
+/* the loops over readings are compiled twice on x86-64 Linux with GCC, for AVX2 (four values per
+ * instruction) and for the baseline (two), and the loader picks the one the processor runs; no fused
+ * multiply-add either way (-std=c99 keeps a * b + c two roundings), so both give the same values */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define CLONES
+#endif
 
 /* numpy.maximum / numpy.minimum: a NaN propagates (C's fmax and fmin drop it) */
 static inline double npmax(double a, double b) { return a < b ? b : a; }
@@ -391,12 +399,51 @@ HOT void distances_dm(int d, int model, const double *theta, const double *X, Py
                  : ((L)->model == FULL ? call(2, FULL)               \
                     : (L)->model == AXIS ? call(2, AXIS) : call(2, SPHERE)))
 
+/* the distances (4) and their Jacobian (5) of every reading: r (n), J (p, n) row-major */
+HOT void jacobian_dm(int d, int model, const double *theta, const double *X, Py_ssize_t n, double *r, double *Jout) {
+    int p = d + (model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2);
+    double M[MAXD][MAXD], J[MAXP][BLOCK];
+    block B;
+    matrix_dm(d, model, theta + d, M);
+    for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
+        int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
+        block_surface(d, theta, M, X, n, i0, m, &B);
+        block_jacobian(d, model, M, &B, m, J);
+        memcpy(r + i0, B.r, sizeof(double) * m);
+        for (int a = 0; a < p; a++) memcpy(Jout + a * n + i0, J[a], sizeof(double) * m);
+    }
+}
+
+static CLONES double data_objective_any(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss,
+                                       double sigma) {
+#define OBJ(d, model) data_objective(d, model, theta, X, n, loss, sigma)
+    return DISPATCH(L, OBJ);
+#undef OBJ
+}
+
+static CLONES void data_normal_any(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss,
+                                   double sigma, double A[MAXP][MAXP], double *g) {
+#define NORMAL(d, model) (data_normal(d, model, theta, X, n, loss, sigma, A, g), 0)
+    (void)DISPATCH(L, NORMAL);
+#undef NORMAL
+}
+
+static CLONES void distances_any(const layout *L, const double *theta, const double *X, Py_ssize_t n, double *r) {
+#define DIST(d, model) (distances_dm(d, model, theta, X, n, r), 0)
+    (void)DISPATCH(L, DIST);
+#undef DIST
+}
+
+static CLONES void jacobian_any(const layout *L, const double *theta, const double *X, Py_ssize_t n, double *r,
+                                double *J) {
+#define JAC(d, model) (jacobian_dm(d, model, theta, X, n, r, J), 0)
+    (void)DISPATCH(L, JAC);
+#undef JAC
+}
+
 /* objective of eq. (3) */
 static double objective(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma) {
-#define OBJ(d, model) data_objective(d, model, theta, X, n, loss, sigma)
-    double data = DISPATCH(L, OBJ);
-#undef OBJ
-    return data + prior_value(L, theta);
+    return data_objective_any(L, theta, X, n, loss, sigma) + prior_value(L, theta);
 }
 
 /* A = J^T W J / sigma^2 + Jq^T Jq and g = J^T W r / sigma^2 + Jq^T q, eq. (3) */
@@ -407,9 +454,7 @@ static void normal_equations(const layout *L, const double *theta, const double 
         g[a] = 0.0;
         for (int b = 0; b < p; b++) A[a][b] = 0.0;
     }
-#define NORMAL(d, model) (data_normal(d, model, theta, X, n, loss, sigma, A, g), 0)
-    (void)DISPATCH(L, NORMAL);
-#undef NORMAL
+    data_normal_any(L, theta, X, n, loss, sigma, A, g);
     double s2 = sigma * sigma, q[MAXP + 1], Jq[(MAXP + 1) * MAXP];
     int rows = prior_rows(L, theta, q, Jq);
     for (int a = 0; a < p; a++) {
@@ -514,21 +559,6 @@ static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, in
     *conv_out = converged;
 }
 
-/* the distances (4) and their Jacobian (5) of every reading: r (n), J (p, n) row-major */
-HOT void jacobian_dm(int d, int model, const double *theta, const double *X, Py_ssize_t n, double *r, double *Jout) {
-    int p = d + (model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2);
-    double M[MAXD][MAXD], J[MAXP][BLOCK];
-    block B;
-    matrix_dm(d, model, theta + d, M);
-    for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
-        int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
-        block_surface(d, theta, M, X, n, i0, m, &B);
-        block_jacobian(d, model, M, &B, m, J);
-        memcpy(r + i0, B.r, sizeof(double) * m);
-        for (int a = 0; a < p; a++) memcpy(Jout + a * n + i0, J[a], sizeof(double) * m);
-    }
-}
-
 /* ---- Python interface ---- */
 
 static int get_problem(Py_buffer *theta, Py_buffer *X, int d, int model, layout *L, Py_ssize_t *n) {
@@ -595,9 +625,7 @@ static PyObject *py_distances(PyObject *self, PyObject *args) {
         const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
         double *r = (double *)out.buf;
         Py_BEGIN_ALLOW_THREADS
-#define DIST(dd, model) (distances_dm(dd, model, th, x, n, r), 0)
-        (void)DISPATCH(&L, DIST);
-#undef DIST
+        distances_any(&L, th, x, n, r);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&theta);
@@ -623,9 +651,7 @@ static PyObject *py_jacobian(PyObject *self, PyObject *args) {
         const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
         double *rr = (double *)r.buf, *JJ = (double *)J.buf;
         Py_BEGIN_ALLOW_THREADS
-#define JAC(dd, model) (jacobian_dm(dd, model, th, x, n, rr, JJ), 0)
-        (void)DISPATCH(&L, JAC);
-#undef JAC
+        jacobian_any(&L, th, x, n, rr, JJ);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&theta);

@@ -137,8 +137,10 @@ def _flat_basis(model: str, d: int) -> np.ndarray:
 
 
 def matrix_of(model: str, d: int, m: np.ndarray) -> np.ndarray:
-    """The matrix M of a model's parameters m (symmetric, d x d)."""
-    return (np.asarray(m, dtype=float) @ _flat_basis(model, d)).reshape(d, d)
+    """The matrix M of a model's parameters m (symmetric, d x d); parameter vectors stacked as rows
+    (k, n_m) give k matrices (k, d, d)."""
+    m = np.asarray(m, dtype=float)
+    return (m @ _flat_basis(model, d)).reshape(*m.shape[:-1], d, d)
 
 
 def params_of(model: str, d: int, M: np.ndarray) -> np.ndarray:

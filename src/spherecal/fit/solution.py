@@ -95,21 +95,27 @@ def positive_definite(Mn: np.ndarray) -> np.ndarray:
 
 
 def physical(theta: np.ndarray, model: str, frame: Frame, field: float | None):
-    """(offset, matrix, F) in raw units from normalised parameters (see the module docstring)."""
+    """(offset, matrix, F) in raw units from normalised parameters (see the module docstring);
+    ``theta`` of shape (k, p) gives them for k parameter vectors at once: (k, 3), (k, 3, 3), (k,)."""
+    th = np.asarray(theta, dtype=float)
+    if th.ndim == 1:
+        b, M, F = physical(th[None], model, frame, field)
+        return b[0], M[0], float(F[0])
     d = frame.d
-    Mn = matrix_of(model, d, theta[d:])
-    b = frame.c + frame.s * (frame.P @ theta[:d])
+    Mn = matrix_of(model, d, th[:, d:])
+    b = frame.c + frame.s * (th[:, :d] @ frame.P.T)
+    det = np.abs(np.linalg.det(Mn))
     if d == 3:
         Mu = Mn / frame.s
-        F = field if field is not None else frame.s * abs(float(np.linalg.det(Mn))) ** (-1.0 / 3.0)
-        return b, F * Mu, F
+        F = np.full(len(th), float(field)) if field is not None else frame.s * det ** (-1.0 / 3.0)
+        return b, F[:, None, None] * Mu, F
     nrm = frame.normal  # b keeps the mean reading along the normal (c is the mean)
-    mbar = np.sqrt(abs(float(np.linalg.det(Mn))))
-    Mu = (frame.P @ Mn @ frame.P.T + mbar * np.outer(nrm, nrm)) / frame.s
+    mbar = np.sqrt(det)
+    Mu = (frame.P @ Mn @ frame.P.T + mbar[:, None, None] * np.outer(nrm, nrm)) / frame.s
     if frame.level is not None:
         Mu = frame.level @ Mu
-    F = field if field is not None else frame.s / mbar
-    return b, F * Mu, F
+    F = np.full(len(th), float(field)) if field is not None else frame.s / mbar
+    return b, F[:, None, None] * Mu, F
 
 
 def assemble(prep: Prepared, sol: Solution, *, field, method, sensor, units, calibrated_units,
@@ -128,7 +134,7 @@ def assemble(prep: Prepared, sol: Solution, *, field, method, sensor, units, cal
                                     "through more orientations")
     finite_cov = np.all(np.isfinite(sol.cov))
     phys_cov = uncertainty.physical_covariance(
-        lambda t: physical(t, model, frame, field), theta, sol.cov) if finite_cov else None
+        lambda ts: physical(ts, model, frame, field), theta, sol.cov) if finite_cov else None
     pred = uncertainty.predictions(theta, model, d, sol.cov) if finite_cov else \
         {"norm_rms": np.inf, "norm_max": np.inf, "direction_rms": np.inf, "heading_rms": np.inf}
     q = quality_mod.summarise(

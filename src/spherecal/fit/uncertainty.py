@@ -52,18 +52,15 @@ SHAPE_NAMES = ("X scale", "Y scale", "Z scale", "X-Y cross term", "X-Z cross ter
 
 
 def physical_covariance(to_physical: Callable, theta: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """13 x 13 covariance of (offset 3, matrix 9 row-major, field) from that of theta."""
-    def flat(t):
-        b, M, F = to_physical(t)
-        return np.concatenate([b, M.ravel(), [F]])
-
-    G = np.empty((13, len(theta)))
-    for j in range(len(theta)):
-        h = 1e-6 * (1.0 + abs(theta[j]))
-        tp, tm = theta.copy(), theta.copy()
-        tp[j] += h
-        tm[j] -= h
-        G[:, j] = (flat(tp) - flat(tm)) / (2 * h)
+    """13 x 13 covariance of (offset 3, matrix 9 row-major, field) from that of theta, by central
+    differences; ``to_physical`` maps parameter vectors stacked as rows (k, p) to (offsets (k, 3),
+    matrices (k, 3, 3), fields (k,))."""
+    p = len(theta)
+    h = 1e-6 * (1.0 + np.abs(theta))
+    steps = np.diag(h)
+    b, M, F = to_physical(np.concatenate([theta + steps, theta - steps]))
+    flat = np.concatenate([b, M.reshape(2 * p, 9), F[:, None]], axis=1)  # (2p, 13)
+    G = ((flat[:p] - flat[p:]) / (2 * h[:, None])).T
     return G @ cov @ G.T
 
 
