@@ -662,7 +662,40 @@ static PyObject *py_jacobian(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+static PyObject *py_objective(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer theta, X;
+    int d, model, loss;
+    double sigma, tau, log_gain0, gain_sigma;
+    if (!PyArg_ParseTuple(args, "y*y*iiidddd", &theta, &X, &d, &model, &loss, &sigma, &tau, &log_gain0, &gain_sigma))
+        return NULL;
+    layout L;
+    Py_ssize_t n = 0;
+    int ok = get_problem(&theta, &X, d, model, &L, &n);
+    if (ok && (loss < LINEAR || loss > TUKEY)) {
+        PyErr_Format(PyExc_ValueError, "loss must be 0, 1 or 2 (got %d)", loss);
+        ok = 0;
+    }
+    double f = 0.0;
+    if (ok) {
+        L.tau = tau;
+        L.log_gain0 = log_gain0;
+        L.gain_sigma = gain_sigma;
+        const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
+        Py_BEGIN_ALLOW_THREADS
+        f = objective(&L, th, x, n, loss, sigma);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&theta);
+    PyBuffer_Release(&X);
+    if (!ok) return NULL;
+    return PyFloat_FromDouble(f);
+}
+
 static PyMethodDef methods[] = {
+    {"objective", py_objective, METH_VARARGS,
+     "objective(theta, X, d, model, loss, sigma, tau, log_gain0, gain_sigma) -> the objective of eq. (3) "
+     "(priors as for lm)."},
     {"jacobian", py_jacobian, METH_VARARGS,
      "jacobian(theta, X, d, model, r, J): the distances (4) of columns X (d, n) into r (n float64) and their "
      "Jacobian (5) into J (p x n float64, C order)."},

@@ -404,12 +404,20 @@ def correlation_time(r: np.ndarray, cutoff: float = 0.05) -> float:
     if n < 20:
         return 1.0
     x = r - r.mean()
+    kmax = max(1, n // 10)
+    # the first lags directly (white residuals fall below the cutoff at once), else all by FFT
+    x0 = float(x @ x)
+    if x0 <= 0:
+        return 1.0
+    first = [float(x[:-k] @ x[k:]) / x0 for k in range(1, min(kmax, 8) + 1)]
+    below = [k for k, a in enumerate(first, start=1) if a < cutoff]
+    if below:
+        return float(min(max(1.0 + 2.0 * sum(first[:below[0] - 1]), 1.0), n / 10.0))
     f = np.fft.rfft(x, 2 * n)
     ac = np.fft.irfft(f * np.conj(f))[:n]
     if ac[0] <= 0:
         return 1.0
     ac = ac / ac[0]
-    kmax = max(1, n // 10)
     below = np.flatnonzero(ac[1:kmax + 1] < cutoff)
     k = int(below[0]) + 1 if len(below) else kmax + 1
     t = 1.0 + 2.0 * float(np.sum(ac[1:k]))
@@ -467,6 +475,22 @@ def _prior_value(theta, d, model, prior) -> float:
     return 0.5 * v
 
 
+def _prior_arguments(prior) -> tuple:
+    """The prior as the kernels take it: (tau, log_gain0, gain_sigma), NaN / 0 for "off"."""
+    prior = _as_prior(prior)
+    tau = np.nan if prior.tau is None else float(prior.tau)
+    g0 = np.nan if prior.log_gain0 is None else float(prior.log_gain0)
+    return tau, g0, float(prior.gain_sigma) if prior.gain_sigma else 0.0
+
+
+def objective(theta, X, model, loss, sigma, prior) -> float:
+    """The objective of eq. (3), readings as columns X (d, n)."""
+    if _compiled(X):
+        return _kernels.objective(np.ascontiguousarray(theta, dtype=float), X, len(X), _MODEL_CODE[model],
+                                  _LOSS_CODE[loss], float(sigma), *_prior_arguments(prior))
+    return _objective(theta, X, model, loss, sigma, prior)[0]
+
+
 def _objective(theta, X, model, loss, sigma, prior):
     """Objective of eq. (3) and the :func:`_surface` quantities, readings as columns X (d, n)."""
     surface = _surface(theta, X, model)
@@ -485,13 +509,9 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
     X = _columns(x)
     d = len(X)
     if _compiled(X):
-        prior = _as_prior(prior)
         theta = np.array(theta, dtype=float)  # updated in place by the kernel
-        tau = np.nan if prior.tau is None else float(prior.tau)
-        g0 = np.nan if prior.log_gain0 is None else float(prior.log_gain0)
-        gs = float(prior.gain_sigma) if prior.gain_sigma else 0.0
-        f, it, converged = _kernels.lm(theta, X, d, _MODEL_CODE[model], _LOSS_CODE[loss], float(sigma), tau, g0, gs,
-                                       int(max_iter), float(tol), float(ftol))
+        f, it, converged = _kernels.lm(theta, X, d, _MODEL_CODE[model], _LOSS_CODE[loss], float(sigma),
+                                       *_prior_arguments(prior), int(max_iter), float(tol), float(ftol))
         return theta, f, it, converged
     lam = 1e-3
     f, surface = _objective(theta, X, model, loss, sigma, prior)
@@ -609,7 +629,7 @@ def refine(x: np.ndarray, model: str, theta0: np.ndarray, *, robust: bool = True
         inlier = np.abs(r) <= TUKEY_C * sigma
     else:
         inlier = np.ones(len(r), dtype=bool)
-    f, _ = _objective(theta, _columns(x), model, loss, sigma, prior)
+    f = objective(theta, _columns(x), model, loss, sigma, prior)
     _, Jq = prior_residuals(theta, d, model, prior)
     Ji = J[inlier]
     corr_time = correlation_time(np.where(inlier, r, 0.0))

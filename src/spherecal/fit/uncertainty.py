@@ -37,6 +37,7 @@ Held by the prior
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
@@ -64,22 +65,38 @@ def physical_covariance(to_physical: Callable, theta: np.ndarray, cov: np.ndarra
     return G @ cov @ G.T
 
 
-def predictions(theta: np.ndarray, model: str, d: int, cov: np.ndarray) -> dict:
-    """Predicted norm / direction / heading errors (relative / radians) over the sphere or circle."""
+@lru_cache(maxsize=None)
+def _surface_directions(d: int) -> np.ndarray:
+    """The directions the predicted errors are averaged over (read-only): 500 on the sphere, 360 on the circle."""
     U = fibonacci_sphere(500) if d == 3 else unit_circle(360)
+    U.setflags(write=False)
+    return U
+
+
+def predictions(theta: np.ndarray, model: str, d: int, cov: np.ndarray) -> dict:
+    """Predicted norm / direction / heading errors (relative / radians) over the sphere or circle.
+
+    At a point of the fitted surface, x - b = e = M^-1 u (|u| = 1), the calibrated value y = M e
+    moves by H dtheta with H = [-M | E_p e] (d x p); the norm error is u^T H dtheta (the norm
+    Jacobian J of eq. 2 there) and the direction error (I - u u^T) H dtheta / |y|, so
+
+        var_norm = J cov J^T,   var_dir = tr(P H cov H^T P) = tr(H cov H^T) - var_norm
+
+    (P = I - u u^T is a projector: tr(P A P) = tr(P A) = tr(A) - u^T A u)."""
+    U = _surface_directions(d)
+    n, p = len(U), len(theta)
     E = geometric.basis(model, d)
     M = matrix_of(model, d, theta[d:])
     e = U @ np.linalg.inv(M).T  # x - b for points on the fitted surface
     xk = e + theta[:d]
     _, J = norm_jacobian(theta, xk, model)
     var_norm = np.einsum("ij,ij->i", J @ cov, J)
-    H = np.empty((len(U), d, len(theta)))
+    H = np.empty((n, d, p))
     H[:, :, :d] = -M
-    for p, Ep in enumerate(E):
-        H[:, :, d + p] = e @ Ep.T
-    Pu = np.eye(d)[None] - U[:, :, None] * U[:, None, :]
-    PH = Pu @ H
-    var_dir = np.einsum("kij,kij->k", PH @ cov, PH)
+    H[:, :, d:] = np.tensordot(e, E, axes=([1], [2])).transpose(0, 2, 1)  # (E_p e)_i
+    Hf = H.reshape(n * d, p)
+    trace = np.einsum("ij,ij->i", Hf @ cov, Hf).reshape(n, d).sum(axis=1)
+    var_dir = trace - var_norm
     var_norm = np.maximum(var_norm, 0)
     var_dir = np.maximum(var_dir, 0)
     direction = float(np.sqrt(var_dir.mean()))
