@@ -255,23 +255,46 @@ def kasa(x: np.ndarray) -> tuple[np.ndarray, float] | None:
     return centre, float(np.sqrt(r2))
 
 
+@lru_cache(maxsize=1)
+def _kasa_layout():
+    """Where :func:`kasa_from_moments` reads its moments in S: for G (4 x 4, flat) and the right-hand
+    side (4 x 3 terms), the (i, j) entries of S and their factors (the normal equations' 4 and 2 over
+    the design matrix's coefficients: powers of two, so each product is exact)."""
+    exps, where = _moment_layout()
+    pos = {e: (i, j, c) for e, (i, j, c) in zip(exps, where)}
+    e = np.eye(3, dtype=int)
+
+    def at(powers, factor):
+        i, j, c = pos[tuple(int(v) for v in powers)]
+        return i, j, factor / c
+
+    g = [at(e[i] + e[j], 4.0) for i in range(3) for j in range(3)]
+    gi = []
+    for i in range(4):
+        for j in range(4):
+            if i < 3 and j < 3:
+                gi.append(g[3 * i + j])
+            elif i == 3 and j == 3:
+                gi.append((9, 9, 0.0))  # S[9, 9] = 1 times 0; G[3, 3] = 1 is set afterwards
+            else:
+                gi.append(at(e[min(i, j)], 2.0))
+    ri = [[at(e[i] + 2 * e[k], 2.0) for k in range(3)] for i in range(3)] + [[at(2 * e[k], 1.0) for k in range(3)]]
+    flat = np.array(gi)
+    rflat = np.array(ri).reshape(12, 3)
+    return (flat[:, 0].astype(int), flat[:, 1].astype(int), flat[:, 2],
+            rflat[:, 0].astype(int), rflat[:, 1].astype(int), rflat[:, 2])
+
+
 def kasa_from_moments(S: np.ndarray) -> tuple[np.ndarray, float] | None:
     """The Kasa sphere fit from the moment matrix alone (no pass over the readings).
 
     Normal equations of |x|^2 = 2 x0.x + c with regressors (2x, 2y, 2z, 1): their entries are
     moments of degree <= 2 (left) and <= 3 (right), all held by S.
     """
-    m = raw_moments(S)
-    e = np.eye(3, dtype=int)
-    G = np.empty((4, 4))
-    rhs = np.empty(4)
-    for i in range(3):
-        for j in range(3):
-            G[i, j] = 4 * m[tuple(e[i] + e[j])]
-        G[i, 3] = G[3, i] = 2 * m[tuple(e[i])]
-        rhs[i] = 2 * sum(m[tuple(e[i] + 2 * e[k])] for k in range(3))
+    gi, gj, gf, ri, rj, rf = _kasa_layout()
+    G = (S[gi, gj] * gf).reshape(4, 4)
     G[3, 3] = 1.0
-    rhs[3] = sum(m[tuple(2 * e[k])] for k in range(3))
+    rhs = (S[ri, rj] * rf).reshape(4, 3).sum(axis=1)
     try:
         sol = np.linalg.solve(G, rhs)
     except np.linalg.LinAlgError:

@@ -70,6 +70,7 @@ import numpy as np
 from ..errors import InsufficientDataError
 from ..geometry import colnorm, rownorm
 from . import algebraic
+from .geometric import median
 
 MIN_READINGS = 30  # below this a robust scale is meaningless (the robust fit is off as well)
 N_SUBSETS = 120
@@ -163,7 +164,7 @@ def _fit_subset(z: np.ndarray):
 
 
 def _median_abs(r: np.ndarray) -> float:
-    return float(np.median(np.abs(r)))
+    return median(np.abs(r))
 
 
 def _concentrate(z, cand, h, max_steps=20):
@@ -190,7 +191,7 @@ def _rejection(z, b, M, step: int = 1):
     r = _residuals(z, b, M) * g  # relative to the radius
     a = np.abs(r)
     rs, as_ = r[::step], a[::step]
-    sigma0 = 1.4826 * float(np.median(as_))
+    sigma0 = 1.4826 * median(as_)
     core = as_ <= 2.5 * sigma0
     sigma = float(np.sqrt(np.mean(rs[core] ** 2)) / 0.9) if np.any(core) else sigma0
     limit = max(REJECT_SIGMAS * sigma, REJECT_FLOOR)
@@ -235,8 +236,9 @@ def screen(x: np.ndarray, *, seed: int = 0, quick: bool = True) -> Screen:
     step = max(1, n // STAT_POINTS)  # the statistics of a large cloud from every step-th reading
     k = _pow2_scale(x[::step])
     xq = x[::step] / k
-    c = np.median(xq, axis=0)
-    s = float(np.median(np.linalg.norm(xq - c, axis=1)))
+    cols = np.ascontiguousarray(xq.T)
+    c = np.array([median(v) for v in cols])  # numpy.median(xq, axis=0)
+    s = median(colnorm(cols - c[:, None]))
     if not s > 0:  # more than half of the readings are one value: leave it to the spread checks
         return Screen(np.ones(n, dtype=bool), None, None, 0.0)
     zq = (xq - c) / s
@@ -278,7 +280,7 @@ def screen(x: np.ndarray, *, seed: int = 0, quick: bool = True) -> Screen:
     for _ in range(3):  # reweighting: refit the readings within 2.5 robust sigmas (all of them, not a sample)
         r = _residuals(z, b, M)
         a = np.abs(r)
-        sigma0 = 1.4826 * float(np.median(a))
+        sigma0 = 1.4826 * median(a)
         core = a <= 2.5 * sigma0
         nxt = _fit_subset(z[core]) if np.count_nonzero(core) >= 12 else None
         if nxt is None or not _median_abs(_residuals(z, *nxt)) <= _median_abs(r):
