@@ -147,7 +147,7 @@ def als_noise_variance(S: np.ndarray) -> tuple[float, np.ndarray]:
     """Estimate sigma^2 (normalised units) as the smallest root of lambda_min(psi(s2)) = 0.
 
     lambda_min decreases through zero at the root; it is found by Newton steps on
-    lambda_min(s2), whose derivative is v^T (Psi1 + 2 s2 Psi2) v for the eigenvector v, kept inside a
+    lambda_min(s2) from s2 = 0, whose derivative is v^T (Psi1 + 2 s2 Psi2) v for the eigenvector v, kept inside a
     bisection bracket (a step that leaves the bracket is a bisection), to a bracket of 1e-15 or
     until lambda_min is zero to working precision (``|lambda_min| <= 1e-13 max|lambda|``: below that
     its value is the rounding of the eigensolver, and bisecting on its sign only wanders within
@@ -164,7 +164,7 @@ def als_noise_variance(S: np.ndarray) -> tuple[float, np.ndarray]:
     lo, hi = 0.0, 0.25
     if lam(hi)[0] > 0:
         return 0.0, S
-    s2 = 0.5 * (lo + hi)
+    s2 = 0.0  # lambda_min(S) > 0 there, and Newton's first step lands next to the root (noise << radius)
     for _ in range(100):
         f, df, scale = lam(s2)
         if f > 0:
@@ -204,6 +204,10 @@ def quadric_to_ellipsoid(v: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
 _C1 = np.zeros((6, 6))
 _C1[:3, :3] = np.array([[-1.0, 1.0, 1.0], [1.0, -1.0, 1.0], [1.0, 1.0, -1.0]])
 _C1[3:, 3:] = -4.0 * np.eye(3)
+# its inverse, exact in binary: [[0, 1/2, 1/2], [1/2, 0, 1/2], [1/2, 1/2, 0]] and -I/4
+_C1_INV = np.zeros((6, 6))
+_C1_INV[:3, :3] = 0.5 * (np.ones((3, 3)) - np.eye(3))
+_C1_INV[3:, 3:] = -0.25 * np.eye(3)
 
 
 def li_griffiths(S: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -214,7 +218,7 @@ def li_griffiths(S: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     except np.linalg.LinAlgError:
         return None
     R = S11 - S12 @ T
-    evals, evecs = np.linalg.eig(np.linalg.solve(_C1, R))
+    evals, evecs = np.linalg.eig(_C1_INV @ R)
     evecs = np.real(evecs)
     # minimise v^T R v subject to v^T C v = 1: among eigenvectors with v^T C v > 0 the one with the
     # smallest v^T R v / v^T C v (the single positive eigenvalue when R is definite; the null
