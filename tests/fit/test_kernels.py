@@ -183,3 +183,20 @@ def test_median_is_numpys():
             want, got = float(np.median(a)), geometric.median(a)
             assert (np.isnan(want) and np.isnan(got)) or want == got, (n, t, want, got)
     assert np.isnan(geometric.median(np.zeros(0)))
+
+
+@needs_kernels
+def test_lm_beyond_the_kept_surface_store(numpy_path):
+    """More readings than the kernel keeps surface quantities for between steps (65 536): it
+    recomputes them per block, with the same answer."""
+    rng = np.random.default_rng(11)
+    v = rng.normal(size=(70000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    x = v * np.array([1.05, 0.97, 1.0]) + np.array([0.1, -0.05, 0.02]) + 0.003 * rng.normal(size=(70000, 3))
+    theta0 = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    out = {}
+    for name, on in (("numpy", True), ("compiled", False)):
+        numpy_path(on)
+        out[name] = geometric._lm(x, "full", theta0.copy(), "tukey", 0.003, 0.1, 100, 1e-12, 1e-15)
+    np.testing.assert_allclose(out["compiled"][0], out["numpy"][0], atol=1e-9)
+    assert out["compiled"][3] == out["numpy"][3]

@@ -210,6 +210,7 @@ static double prior_value(const layout *L, const double *theta) {
  * block: every loop below is straight-line code over i, which the compiler turns into vector
  * instructions (numpy's speed on each operation without its passes over memory). */
 enum { BLOCK = 64 };
+#define STORE_MAX 65536 /* readings whose surface quantities lm keeps between steps (2 x 96 bytes each) */
 
 typedef struct {
     double e[MAXD][BLOCK], u[MAXD][BLOCK], Mu[MAXD][BLOCK];
@@ -347,14 +348,15 @@ HOT void block_loss(int loss, int want_weights, const double *r, double isig, in
 
 /* the data part of the objective of eq. (3), for one (d, model) */
 HOT double data_objective(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss,
-                          double sigma) {
+                          double sigma, block *store) {
     double M[MAXD][MAXD], rh[BLOCK], data = 0.0, isig = 1.0 / sigma;
-    block B;
+    block local;
     matrix_dm(d, model, theta + d, M);
     for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
         int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
-        block_surface(d, theta, M, X, n, i0, m, &B);
-        block_loss(loss, 0, B.r, isig, m, rh);
+        block *B = store ? store + i0 / BLOCK : &local;
+        block_surface(d, theta, M, X, n, i0, m, B);
+        block_loss(loss, 0, B->r, isig, m, rh);
         data += sum(rh, m);
     }
     return data;
@@ -363,20 +365,21 @@ HOT double data_objective(int d, int model, const double *theta, const double *X
 /* the data part of A = J^T W J / sigma^2 and g = J^T W r / sigma^2 of eq. (3) (before the division
  * by sigma^2), upper triangle of A */
 HOT void data_normal(int d, int model, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma,
-                     double A[MAXP][MAXP], double *g) {
+                     block *store, double A[MAXP][MAXP], double *g) {
     int p = d + (model == SPHERE ? 1 : model == AXIS ? d : d + d * (d - 1) / 2);
     double M[MAXD][MAXD], J[MAXP][BLOCK], JW[MAXP][BLOCK], w[BLOCK], isig = 1.0 / sigma;
-    block B;
+    block local;
     matrix_dm(d, model, theta + d, M);
     for (Py_ssize_t i0 = 0; i0 < n; i0 += BLOCK) {
         int m = n - i0 < BLOCK ? (int)(n - i0) : BLOCK;
-        block_surface(d, theta, M, X, n, i0, m, &B);
-        block_jacobian(d, model, M, &B, m, J);
-        block_loss(loss, 1, B.r, isig, m, w);
+        block *B = store ? store + i0 / BLOCK : &local;
+        if (!store) block_surface(d, theta, M, X, n, i0, m, B);
+        block_jacobian(d, model, M, B, m, J);
+        block_loss(loss, 1, B->r, isig, m, w);
         for (int a = 0; a < p; a++)
             for (int i = 0; i < m; i++) JW[a][i] = J[a][i] * w[i];
         for (int a = 0; a < p; a++) {
-            g[a] += dot(JW[a], B.r, m);
+            g[a] += dot(JW[a], B->r, m);
             for (int c = a; c < p; c++) A[a][c] += dot(JW[a], J[c], m);
         }
     }
@@ -415,15 +418,15 @@ HOT void jacobian_dm(int d, int model, const double *theta, const double *X, Py_
 }
 
 static CLONES double data_objective_any(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss,
-                                       double sigma) {
-#define OBJ(d, model) data_objective(d, model, theta, X, n, loss, sigma)
+                                       double sigma, block *store) {
+#define OBJ(d, model) data_objective(d, model, theta, X, n, loss, sigma, store)
     return DISPATCH(L, OBJ);
 #undef OBJ
 }
 
 static CLONES void data_normal_any(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss,
-                                   double sigma, double A[MAXP][MAXP], double *g) {
-#define NORMAL(d, model) (data_normal(d, model, theta, X, n, loss, sigma, A, g), 0)
+                                   double sigma, block *store, double A[MAXP][MAXP], double *g) {
+#define NORMAL(d, model) (data_normal(d, model, theta, X, n, loss, sigma, store, A, g), 0)
     (void)DISPATCH(L, NORMAL);
 #undef NORMAL
 }
@@ -441,20 +444,22 @@ static CLONES void jacobian_any(const layout *L, const double *theta, const doub
 #undef JAC
 }
 
-/* objective of eq. (3) */
-static double objective(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma) {
-    return data_objective_any(L, theta, X, n, loss, sigma) + prior_value(L, theta);
+/* objective of eq. (3); with ``store`` (ceil(n / BLOCK) blocks, or NULL) the readings' surface
+ * quantities are kept there for normal_equations at the same theta */
+static double objective(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss, double sigma,
+                        block *store) {
+    return data_objective_any(L, theta, X, n, loss, sigma, store) + prior_value(L, theta);
 }
 
 /* A = J^T W J / sigma^2 + Jq^T Jq and g = J^T W r / sigma^2 + Jq^T q, eq. (3) */
 static void normal_equations(const layout *L, const double *theta, const double *X, Py_ssize_t n, int loss,
-                             double sigma, double A[MAXP][MAXP], double *g) {
+                             double sigma, block *store, double A[MAXP][MAXP], double *g) {
     int p = L->p;
     for (int a = 0; a < p; a++) {
         g[a] = 0.0;
         for (int b = 0; b < p; b++) A[a][b] = 0.0;
     }
-    data_normal_any(L, theta, X, n, loss, sigma, A, g);
+    data_normal_any(L, theta, X, n, loss, sigma, store, A, g);
     double s2 = sigma * sigma, q[MAXP + 1], Jq[(MAXP + 1) * MAXP];
     int rows = prior_rows(L, theta, q, Jq);
     for (int a = 0; a < p; a++) {
@@ -511,10 +516,24 @@ static double vnorm(int p, const double *a) {
 static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, int loss, double sigma, int max_iter,
                double tol, double ftol, double *f_out, int *it_out, int *conv_out) {
     int p = L->p, it = 0, converged = 0;
-    double lam = 1e-3, f = objective(L, theta, X, n, loss, sigma);
+    /* the surface quantities at theta, kept from the objective for the next normal equations (an
+     * accepted step's objective computed them): two stores, swapped on acceptance; none when the
+     * readings are too many to keep (each block recomputes them then) */
+    block *cur = NULL, *nxt = NULL;
+    Py_ssize_t nblocks = (n + BLOCK - 1) / BLOCK;
+    if (n <= STORE_MAX && nblocks > 0) {
+        cur = PyMem_RawMalloc(sizeof(block) * nblocks);
+        nxt = PyMem_RawMalloc(sizeof(block) * nblocks);
+        if (!cur || !nxt) {
+            PyMem_RawFree(cur);
+            PyMem_RawFree(nxt);
+            cur = nxt = NULL;
+        }
+    }
+    double lam = 1e-3, f = objective(L, theta, X, n, loss, sigma, cur);
     double A[MAXP][MAXP], H[MAXP][MAXP], g[MAXP], rhs[MAXP], step[MAXP], cand[MAXP], damp[MAXP];
     for (it = 1; it <= max_iter; it++) {
-        normal_equations(L, theta, X, n, loss, sigma, A, g);
+        normal_equations(L, theta, X, n, loss, sigma, cur, A, g);
         for (int a = 0; a < p; a++) damp[a] = npmax(A[a][a], 1e-12);
         int improved = 0;
         double f_new = 0.0;
@@ -532,7 +551,7 @@ static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, in
                 step[a] = -step[a];
                 cand[a] = theta[a] + step[a];
             }
-            f_new = objective(L, cand, X, n, loss, sigma);
+            f_new = objective(L, cand, X, n, loss, sigma, nxt);
             if (isfinite(f_new) && f_new <= f) {
                 improved = 1;
                 break;
@@ -547,12 +566,17 @@ static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, in
         double f_old = f;
         memcpy(theta, cand, sizeof(double) * p);
         f = f_new;
+        block *t = cur;
+        cur = nxt;
+        nxt = t;
         lam = npmax(lam / 10, 1e-12);
         if (small || (f_old - f) <= ftol * npmax(f_old, 1e-300)) {
             converged = 1;
             break;
         }
     }
+    PyMem_RawFree(cur);
+    PyMem_RawFree(nxt);
     if (it > max_iter) it = max_iter;
     *f_out = f;
     *it_out = it;
@@ -683,7 +707,7 @@ static PyObject *py_objective(PyObject *self, PyObject *args) {
         L.gain_sigma = gain_sigma;
         const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
         Py_BEGIN_ALLOW_THREADS
-        f = objective(&L, th, x, n, loss, sigma);
+        f = objective(&L, th, x, n, loss, sigma, NULL);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&theta);
