@@ -231,6 +231,7 @@ def _surface(theta: np.ndarray, X: np.ndarray, model: str) -> tuple:
 
 def distances_of_columns(theta: np.ndarray, X: np.ndarray, model: str) -> np.ndarray:
     """:func:`distances` of readings given as columns X (d, n)."""
+    X = _kernel_columns(X)
     if _compiled(X):
         out = np.empty(X.shape[1])
         _kernels.distances(np.ascontiguousarray(theta, dtype=float), X, len(X), _MODEL_CODE[model], out)
@@ -239,8 +240,14 @@ def distances_of_columns(theta: np.ndarray, X: np.ndarray, model: str) -> np.nda
 
 
 def _compiled(X: np.ndarray) -> bool:
-    """True when the compiled kernels can take readings X (C-contiguous float64 columns, d = 2 or 3)."""
+    """True when the compiled kernels can take readings X (C-contiguous float64 columns, d = 2 or 3;
+    the public functions make their columns so)."""
     return _kernels is not None and X.dtype == np.float64 and X.flags.c_contiguous and len(X) in (2, 3)
+
+
+def _kernel_columns(X: np.ndarray) -> np.ndarray:
+    """X as the kernels take it: C-contiguous float64 (a copy only when it is not already)."""
+    return np.ascontiguousarray(X, dtype=float) if _kernels is not None else X
 
 
 def _jacobian_of(surface: tuple, model: str) -> np.ndarray:
@@ -269,6 +276,7 @@ def _jacobian_of(surface: tuple, model: str) -> np.ndarray:
 
 def _distance_jacobian_cols(theta: np.ndarray, X: np.ndarray, model: str):
     """Distances (4) and their Jacobian (5) of readings given as columns X (d, n): (r (n,), J (p, n))."""
+    X = _kernel_columns(X)
     if _compiled(X):
         r = np.empty(X.shape[1])
         J = np.empty((n_params(model, len(X)), X.shape[1]))
@@ -485,6 +493,7 @@ def _prior_arguments(prior) -> tuple:
 
 def objective(theta, X, model, loss, sigma, prior) -> float:
     """The objective of eq. (3), readings as columns X (d, n)."""
+    X = _kernel_columns(X)
     if _compiled(X):
         return _kernels.objective(np.ascontiguousarray(theta, dtype=float), X, len(X), _MODEL_CODE[model],
                                   _LOSS_CODE[loss], float(sigma), *_prior_arguments(prior))
@@ -499,14 +508,15 @@ def _objective(theta, X, model, loss, sigma, prior):
     return data + _prior_value(theta, len(X), model, prior), surface
 
 
-def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15):
+def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15, *, columns=False):
     """IRLS Levenberg-Marquardt at fixed sigma, eq. (3); stops when the step is below ``tol``
-    relative to theta or the objective falls by less than ``ftol`` relative.
+    relative to theta or the objective falls by less than ``ftol`` relative. ``x``: readings (n, d),
+    or with ``columns`` the contiguous columns (d, n).
 
     Returns ``(theta, objective, iterations, converged)``; ``converged`` is False when all
     ``max_iter`` iterations were used (a well-posed fit needs fewer than 40; one that needs more is
     sliding along a ridge of the objective towards a degenerate quadric)."""
-    X = _columns(x)
+    X = _kernel_columns(x) if columns else _columns(x)
     d = len(X)
     if _compiled(X):
         theta = np.array(theta, dtype=float)  # updated in place by the kernel
@@ -572,21 +582,21 @@ def refine(x: np.ndarray, model: str, theta0: np.ndarray, *, robust: bool = True
     """
     d = x.shape[1]
     theta = np.asarray(theta0, dtype=float).copy()
-    r = distances(theta, x, model)
+    X = _columns(x)  # every stage below on the columns (d, n)
+    r = distances_of_columns(theta, X, model)
     total_it = 0
     ok = True  # every stage converged
     if sigma is not None:
         loss = "tukey" if robust else "linear"
-        theta, f, total_it, ok = _lm(x, model, theta, loss, sigma, prior, max_iter, **WARM_TOL)
+        theta, f, total_it, ok = _lm(X, model, theta, loss, sigma, prior, max_iter, **WARM_TOL, columns=True)
     elif robust:
-        xb = x
         sigma = robust_sigma(r)
-        theta, _, it, ok = _lm(xb, model, theta, "huber", sigma, prior, max_iter, **STAGE_TOL)
+        theta, _, it, ok = _lm(X, model, theta, "huber", sigma, prior, max_iter, **STAGE_TOL, columns=True)
         total_it += it
         for _ in range(3):  # re-estimate the scale, then redescend
-            r = distances(theta, xb, model)
+            r = distances_of_columns(theta, X, model)
             sigma_new = robust_sigma(r)
-            theta, f, it, conv = _lm(xb, model, theta, "tukey", sigma_new, prior, max_iter, **STAGE_TOL)
+            theta, f, it, conv = _lm(X, model, theta, "tukey", sigma_new, prior, max_iter, **STAGE_TOL, columns=True)
             total_it, ok = total_it + it, ok and conv
             if abs(sigma_new - sigma) <= 0.01 * sigma:
                 sigma = sigma_new
@@ -598,7 +608,7 @@ def refine(x: np.ndarray, model: str, theta0: np.ndarray, *, robust: bool = True
         keep = None
         cut = sigma
         for _ in range(5):
-            r = distances(theta, x, model)
+            r = distances_of_columns(theta, X, model)
             if keep is not None:  # the kept readings' own RMS: efficient where the MAD is noisy
                 cut = max(sigma, float(np.sqrt(np.mean(r[keep] ** 2))))
             new_keep = np.abs(r) <= TUKEY_C * cut
@@ -607,29 +617,30 @@ def refine(x: np.ndarray, model: str, theta0: np.ndarray, *, robust: bool = True
             keep = new_keep
             if keep.sum() <= len(theta) + 2:
                 break
-            theta, f, it, conv = _lm(x[keep], model, theta, "linear", sigma, prior, max_iter)
+            theta, f, it, conv = _lm(X[:, keep], model, theta, "linear", sigma, prior, max_iter, columns=True)
             total_it, ok = total_it + it, ok and conv
         sigma = cut
         loss = "tukey"
     else:
         sigma = max(float(np.sqrt(np.mean(r * r))), 1e-9)
         for _ in range(3):
-            theta, f, it, conv = _lm(x, model, theta, "linear", sigma, prior, max_iter)
+            theta, f, it, conv = _lm(X, model, theta, "linear", sigma, prior, max_iter, columns=True)
             total_it, ok = total_it + it, ok and conv
-            r = distances(theta, x, model)
+            r = distances_of_columns(theta, X, model)
             sigma_new = max(float(np.sqrt(np.mean(r * r))), 1e-9)
             done = abs(sigma_new - sigma) <= 0.01 * sigma
             sigma = sigma_new
             if done:
                 break
         loss = "linear"
-    r, J = distance_jacobian(theta, x, model)
+    r, J = _distance_jacobian_cols(theta, X, model)
+    J = J.T
     if robust:
         sigma = robust_sigma(r) if sigma is None else sigma
         inlier = np.abs(r) <= TUKEY_C * sigma
     else:
         inlier = np.ones(len(r), dtype=bool)
-    f = objective(theta, _columns(x), model, loss, sigma, prior)
+    f = objective(theta, X, model, loss, sigma, prior)
     _, Jq = prior_residuals(theta, d, model, prior)
     Ji = J[inlier]
     corr_time = correlation_time(np.where(inlier, r, 0.0))
