@@ -18,7 +18,7 @@ def in_ci() -> bool:
 
 
 # skips that stay skips under CI: the condition is the machine's, not a missing install
-CI_ALLOWED_SKIPS = ("root may write anywhere",)
+CI_ALLOWED_SKIPS = ("root may write anywhere", "the numpy path was requested (SPHERECAL_NO_KERNELS)")
 
 
 def _ci_refuses(reason: str) -> bool:

@@ -90,6 +90,9 @@ def test_version_unknown_command_and_profile(capsys):
     assert main(["--profile", "fit", str(BUNDLED / "qmc5883l_noisy.csv"), "--json", "--axes", "-Y,+X,-Z"]) == 0
     out = capsys.readouterr()
     assert '"axes": "-Y,+X,-Z"' in out.out and "profile (wall time per stage)" in out.err
+    from spherecal.fit import geometric
+
+    assert f"fit inner loop: {geometric.KERNELS}" in out.err  # which implementation ran: compiled or numpy
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=NAMES)

@@ -18,18 +18,22 @@ from spherecal.fit import geometric
 from spherecal.simulate import simulate
 
 kernels = geometric._kernels
-needs_kernels = pytest.mark.skipif(kernels is None and os.environ.get("CI") != "true",
-                                   reason="the compiled kernels were not built (no C compiler at install)")
+REQUESTED = os.environ.get("SPHERECAL_NO_KERNELS")
+# a skip CI accepts (tests/conftest.py): test-all runs the fit's tests a second time on the numpy path
+NUMPY_PATH_REQUESTED = "the numpy path was requested (SPHERECAL_NO_KERNELS)"
+# where no compiler built the extension the tests below skip, and under CI=true such a skip fails
+needs_kernels = pytest.mark.skipif(kernels is None, reason=NUMPY_PATH_REQUESTED if REQUESTED else
+                                   "the compiled kernels were not built (no C compiler at install)")
 
 
-def test_ci_builds_the_compiled_kernels():
-    """Under CI the extension must have been built: otherwise every figure of bench/speed.py is the
-    fallback's (SPHERECAL_NO_KERNELS selects the numpy path on purpose)."""
-    if os.environ.get("CI") != "true":
-        pytest.skip("only checked under CI=true")
-    if os.environ.get("SPHERECAL_NO_KERNELS"):
-        pytest.skip("numpy path requested")
-    assert geometric.KERNELS == "compiled", "src/spherecal/fit/_kernels.c was not built by pip install"
+def test_the_compiled_kernels_are_built():
+    """pip install builds src/spherecal/fit/_kernels.c where a C compiler is found (CI installs one):
+    without it every figure of bench/speed.py would be the fallback's."""
+    if REQUESTED:
+        pytest.skip(NUMPY_PATH_REQUESTED)
+    if kernels is None:
+        pytest.skip("the compiled kernels were not built (no C compiler at install)")
+    assert geometric.KERNELS == "compiled"
 
 
 @pytest.fixture

@@ -263,6 +263,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.flush()  # a full disk behind stdout shows here, not at exit
         if profile:
             print(profiling.table(records, time.perf_counter() - t0), file=sys.stderr)
+            geometric = sys.modules.get("spherecal.fit.geometric")  # only when the command fitted something
+            if geometric is not None:
+                print(f"  fit inner loop: {geometric.KERNELS}", file=sys.stderr)
         return code
     except SpherecalError as exc:
         print(f"{name}: error: {one_line(exc)}", file=sys.stderr)
