@@ -217,8 +217,9 @@ def select(results, xs, model_req):
     n = max(int(inl.sum()), 2)
     d = xs.shape[1]
     scores = {}
+    X = geometric._columns(xs[inl])  # the common inlier set, as columns once for every model
     for m, r in results.items():
-        res = distances(r.theta, xs[inl], m)
+        res = geometric.distances_of_columns(r.theta, X, m)
         rss = max(float(res @ res), 1e-300)
         scores[m] = float(n * np.log(rss / n) + geometric.n_params(m, d) * np.log(n))
     if model_req != "auto":
