@@ -21,10 +21,10 @@ from ..errors import SpherecalError
 from ..io import serial_lines
 from ..io.limits import check_readings
 
-# the preview fit is the full fit of every reading up to this many (a robust fit of 20 000 readings
-# takes about 0.1 s on a 2-core machine, bench/speed.py); beyond, a preview on PREVIEW_REFINE
-# well-spread readings; the final fit is always the full one
-FULL_PREVIEW_READINGS = 20_000
+# the preview fit is the full fit of every reading up to this many (a robust fit of 100 000 readings
+# takes about 0.05 s on a 2-core machine with the compiled kernels, docs/benchmarks.md section 3);
+# beyond, a preview on PREVIEW_REFINE well-spread readings; the final fit is always the full one
+FULL_PREVIEW_READINGS = 100_000
 PREVIEW_REFINE = 1000
 MIN_FIT_READINGS = 20  # fewer readings are not fitted: the page says it is collecting them
 LOST_RETRIES = 2  # a fit the fitting process died under is tried again this many times in a row
