@@ -70,6 +70,14 @@ Covariance
     moves through the room, slow drifts), so :math:`n/\tau`, not :math:`n`, readings carry
     independent information; without (6) the predicted errors would be optimistic by
     :math:`\sqrt\tau`. For white noise :math:`\tau \approx 1`.
+
+Implementation
+    The functions below are the reference. Where ``setup.py`` could build it, ``_kernels.c``
+    computes (4), (5), the objective (3) with its priors and the whole Levenberg-Marquardt loop of
+    :func:`_lm` in C, on blocks of 64 readings (:data:`KERNELS` says which runs): the same formulas,
+    with products by reciprocals where numpy divides and partial sums in another order, so the two
+    agree to rounding (``tests/fit/test_kernels.py``), and one robust fit of 1500 readings costs
+    about half as much.
 """
 
 from __future__ import annotations
