@@ -142,24 +142,81 @@ def test_whole_fit_matches_numpy(case, numpy_path):
     assert b.quality.residual_rms_percent == pytest.approx(a.quality.residual_rms_percent, rel=1e-6)
 
 
+LM_ARGS = (0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)  # sigma, tau, log_gain0, gain_sigma, max_iter, tol, ftol
+
+
+def _misaligned(shape):
+    buf = np.zeros(int(np.prod(shape)) * 8 + 8, dtype=np.uint8)
+    return np.ndarray(shape, dtype=np.float64, buffer=buf, offset=1)
+
+
 @needs_kernels
-def test_kernels_refuse_bad_buffers():
-    X = np.zeros((3, 10))
-    out = np.empty(10)
-    with pytest.raises(ValueError, match="theta must hold 9"):
-        kernels.lm(np.zeros(4), X, 3, 2, 0, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)
-    with pytest.raises(ValueError, match="d must be 2 or 3"):
-        kernels.distances(np.zeros(9), X, 4, 2, out)
-    with pytest.raises(ValueError, match="loss must be"):
-        kernels.lm(np.zeros(9), X, 3, 2, 7, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)
-    with pytest.raises(ValueError, match="out must hold"):
-        kernels.distances(np.zeros(9), X, 3, 2, np.empty(3))
-    with pytest.raises((TypeError, BufferError, ValueError)):
-        kernels.lm(np.zeros(9), X.T, 3, 2, 0, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)  # not C-contiguous
-    ro = np.zeros(9)
-    ro.setflags(write=False)
-    with pytest.raises((TypeError, BufferError, ValueError)):
-        kernels.lm(ro, X, 3, 2, 0, 0.01, 0.1, np.nan, 0.0, 10, 1e-12, 1e-15)  # theta must be writable
+@pytest.mark.parametrize("case, call, error, message", [
+    ("theta too short", lambda: kernels.lm(np.zeros(4), np.zeros((3, 10)), 3, 2, 0, *LM_ARGS), ValueError,
+     r"theta must be an aligned float64 array of shape \(9,\)"),
+    ("d out of range", lambda: kernels.distances(np.zeros(9), np.zeros((3, 10)), 4, 2, np.empty(10)), ValueError,
+     "d must be 2 or 3"),
+    ("loss out of range", lambda: kernels.lm(np.zeros(9), np.zeros((3, 10)), 3, 2, 7, *LM_ARGS), ValueError,
+     "loss must be"),
+    ("out too short", lambda: kernels.distances(np.zeros(9), np.zeros((3, 10)), 3, 2, np.empty(3)), ValueError,
+     r"out must be an aligned float64 array of shape \(10,\)"),
+    ("J of the wrong shape", lambda: kernels.jacobian(np.zeros(9), np.zeros((3, 10)), 3, 2, np.empty(10),
+                                                      np.empty((10, 9))), ValueError, r"shape \(9, 10\)"),
+    ("readings as rows", lambda: kernels.distances(np.zeros(9), np.zeros((10, 3)), 3, 2, np.empty(10)), ValueError,
+     r"X must be an aligned float64 array of shape \(3, n\)"),
+    ("float32 readings", lambda: kernels.objective(np.zeros(9), np.zeros((3, 10), np.float32), 3, 2, 0, 0.01, 0.1,
+                                                   np.nan, 0.0), ValueError, "X must be an aligned float64"),
+    ("int64 theta", lambda: kernels.lm(np.zeros(9, np.int64), np.zeros((3, 10)), 3, 2, 0, *LM_ARGS), ValueError,
+     "theta must be an aligned float64"),
+    ("bytes for readings", lambda: kernels.distances(np.zeros(9), bytes(240), 3, 2, np.empty(10)), ValueError,
+     "X must be an aligned float64"),
+    ("not C-contiguous", lambda: kernels.lm(np.zeros(9), np.zeros((10, 3)).T, 3, 2, 0, *LM_ARGS), TypeError,
+     "X must be a C-contiguous float64 array"),
+    ("read-only theta", lambda: kernels.lm(np.zeros(9).setflags(write=False) or np.frombuffer(bytes(72)),
+                                           np.zeros((3, 10)), 3, 2, 0, *LM_ARGS), TypeError,
+     "theta must be a writable C-contiguous"),
+    ("misaligned readings", lambda: kernels.distances(np.zeros(9), _misaligned((3, 10)), 3, 2, np.empty(10)),
+     ValueError, "X must be an aligned float64"),
+])
+def test_kernels_refuse_bad_buffers(case, call, error, message):
+    """The raw entry points check every array (dtype, shape, layout, alignment, writability) before
+    touching a reading: garbage in raises, it is never read as readings."""
+    with pytest.raises(error, match=message):
+        call()
+
+
+@needs_kernels
+def test_negative_iteration_budget_is_none(numpy_path):
+    x, theta0 = _problem(np.random.default_rng(3), 3, "full")
+    for on in (True, False):
+        numpy_path(on)
+        theta, f, it, ok = geometric._lm(x, "full", theta0.copy(), "tukey", 0.01, 0.1, max_iter=-3)
+        assert it == 0 and not ok
+        np.testing.assert_array_equal(theta, theta0)
+
+
+def test_a_gain_prior_is_finite_or_off():
+    with pytest.raises(ValueError, match="Prior.log_gain0: expected a finite number or None"):
+        geometric.Prior(tau=0.1, log_gain0=np.nan, gain_sigma=0.1)
+    with pytest.raises(ValueError, match="Prior.gain_sigma"):
+        geometric.Prior(tau=0.1, log_gain0=0.0, gain_sigma=np.inf)
+    assert geometric.Prior(tau=np.nan).tau != geometric.Prior(tau=np.nan).tau  # a NaN tau stays "off"
+
+
+@needs_kernels
+def test_a_start_the_objective_cannot_be_evaluated_at_is_not_converged(numpy_path):
+    """A NaN reading (or least squares at sigma = 0) makes the objective NaN or infinite at the start:
+    no step is taken, and neither path calls that a convergence."""
+    x, theta0 = _problem(np.random.default_rng(5), 3, "full")
+    bad = x.copy()
+    bad[7, 1] = np.nan
+    for on in (True, False):
+        numpy_path(on)
+        for xs, loss, sigma in ((bad, "tukey", 0.01), (x, "linear", 0.0)):
+            with np.errstate(all="ignore"):
+                theta, f, it, ok = geometric._lm(xs, "full", theta0.copy(), loss, sigma, 0.1)
+            assert not np.isfinite(f) and not ok
+            np.testing.assert_array_equal(theta, theta0)
 
 
 def test_numpy_path_on_request(tmp_path):

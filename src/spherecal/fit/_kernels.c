@@ -32,7 +32,7 @@ enum model { SPHERE = 0, AXIS = 1, FULL = 2 };
 #endif
 /* the loops over readings are compiled twice on x86-64 Linux with GCC, for AVX2 (four values per
  * instruction) and for the baseline (two), and the loader picks the one the processor runs; no fused
- * multiply-add either way (-std=c99 keeps a * b + c two roundings), so both give the same values */
+ * multiply-add either way (setup.py compiles with -ffp-contract=off), so both give the same values */
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 #define CLONES __attribute__((target_clones("avx2", "default")))
 #else
@@ -583,137 +583,172 @@ static void lm(const layout *L, double *theta, const double *X, Py_ssize_t n, in
     *conv_out = converged;
 }
 
-/* ---- Python interface ---- */
+/* ---- Python interface ----
+ * Every array is taken through the buffer protocol and checked before any reading is touched:
+ * C-contiguous, aligned float64 of the expected shape (X (d, n), theta (p,), r (n,), J (p, n)). */
 
-static int get_problem(Py_buffer *theta, Py_buffer *X, int d, int model, layout *L, Py_ssize_t *n) {
+/* the arrays of one call: released together */
+typedef struct {
+    Py_buffer view[4];
+    int held;
+} arrays;
+
+static void release(arrays *A) {
+    for (int i = 0; i < A->held; i++) PyBuffer_Release(&A->view[i]);
+    A->held = 0;
+}
+
+/* take obj as a float64 array of ndim dimensions and shape (s0, s1) (-1: any); NULL with an error if not */
+static const Py_buffer *take(arrays *A, PyObject *obj, const char *name, int writable, int ndim, Py_ssize_t s0,
+                             Py_ssize_t s1) {
+    Py_buffer *v = &A->view[A->held];
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, v, flags) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "%s must be a %sC-contiguous float64 array", name, writable ? "writable " : "");
+        return NULL;
+    }
+    A->held++;
+    const char *f = v->format ? v->format : "B";
+    if (*f == '@' || *f == '=') f++;
+    int ok = v->itemsize == (Py_ssize_t)sizeof(double) && strcmp(f, "d") == 0 && v->ndim == ndim &&
+             (s0 < 0 || v->shape[0] == s0) && (ndim < 2 || s1 < 0 || v->shape[1] == s1) &&
+             ((size_t)v->buf % sizeof(double)) == 0;
+    if (!ok) {
+        if (ndim == 1)
+            PyErr_Format(PyExc_ValueError, "%s must be an aligned float64 array of shape (%zd,)", name, s0);
+        else if (s1 < 0)
+            PyErr_Format(PyExc_ValueError, "%s must be an aligned float64 array of shape (%zd, n)", name, s0);
+        else
+            PyErr_Format(PyExc_ValueError, "%s must be an aligned float64 array of shape (%zd, %zd)", name, s0, s1);
+        return NULL;
+    }
+    return v;
+}
+
+/* the layout and the readings X (d, n), then theta (p,), writable for lm */
+static int take_problem(arrays *A, PyObject *theta, PyObject *X, int d, int model, int writable_theta, layout *L,
+                        const double **x, double **th, Py_ssize_t *n) {
     if (!make_layout(L, d, model)) {
         PyErr_Format(PyExc_ValueError, "d must be 2 or 3 and model 0, 1 or 2 (got d=%d, model=%d)", d, model);
         return 0;
     }
-    if (theta->len != (Py_ssize_t)sizeof(double) * L->p) {
-        PyErr_Format(PyExc_ValueError, "theta must hold %d float64 values", L->p);
-        return 0;
-    }
-    if (X->len % ((Py_ssize_t)sizeof(double) * d) != 0) {
-        PyErr_SetString(PyExc_ValueError, "X must be a contiguous (d, n) float64 array");
-        return 0;
-    }
-    *n = X->len / ((Py_ssize_t)sizeof(double) * d);
+    const Py_buffer *vx = take(A, X, "X", 0, 2, d, -1);
+    if (!vx) return 0;
+    const Py_buffer *vt = take(A, theta, "theta", writable_theta, 1, L->p, -1);
+    if (!vt) return 0;
+    *x = (const double *)vx->buf;
+    *th = (double *)vt->buf;
+    *n = vx->shape[1];
     return 1;
+}
+
+static int check_loss(int loss) {
+    if (loss >= LINEAR && loss <= TUKEY) return 1;
+    PyErr_Format(PyExc_ValueError, "loss must be 0, 1 or 2 (got %d)", loss);
+    return 0;
 }
 
 static PyObject *py_lm(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer theta, X;
+    PyObject *otheta, *oX, *out = NULL;
     int d, model, loss, max_iter;
     double sigma, tau, log_gain0, gain_sigma, tol, ftol;
-    if (!PyArg_ParseTuple(args, "w*y*iiiddddidd", &theta, &X, &d, &model, &loss, &sigma, &tau, &log_gain0,
+    if (!PyArg_ParseTuple(args, "OOiiiddddidd", &otheta, &oX, &d, &model, &loss, &sigma, &tau, &log_gain0,
                           &gain_sigma, &max_iter, &tol, &ftol))
         return NULL;
+    arrays A = {.held = 0};
     layout L;
-    Py_ssize_t n = 0;
-    PyObject *out = NULL;
-    if (get_problem(&theta, &X, d, model, &L, &n)) {
-        if (loss < LINEAR || loss > TUKEY) {
-            PyErr_Format(PyExc_ValueError, "loss must be 0, 1 or 2 (got %d)", loss);
-        } else {
-            L.tau = tau;
-            L.log_gain0 = log_gain0;
-            L.gain_sigma = gain_sigma;
-            double f = 0.0;
-            int it = 0, conv = 0;
-            Py_BEGIN_ALLOW_THREADS
-            lm(&L, (double *)theta.buf, (const double *)X.buf, n, loss, sigma, max_iter, tol, ftol, &f, &it, &conv);
-            Py_END_ALLOW_THREADS
-            out = Py_BuildValue("(diO)", f, it, conv ? Py_True : Py_False);
-        }
+    const double *x;
+    double *th;
+    Py_ssize_t n;
+    if (take_problem(&A, otheta, oX, d, model, 1, &L, &x, &th, &n) && check_loss(loss)) {
+        L.tau = tau;
+        L.log_gain0 = log_gain0;
+        L.gain_sigma = gain_sigma;
+        double f = 0.0;
+        int it = 0, conv = 0;
+        if (max_iter < 0) max_iter = 0; /* as numpy's loop: no iteration */
+        Py_BEGIN_ALLOW_THREADS
+        lm(&L, th, x, n, loss, sigma, max_iter, tol, ftol, &f, &it, &conv);
+        Py_END_ALLOW_THREADS
+        out = Py_BuildValue("(diO)", f, it, conv ? Py_True : Py_False);
     }
-    PyBuffer_Release(&theta);
-    PyBuffer_Release(&X);
+    release(&A);
     return out;
 }
 
 static PyObject *py_distances(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer theta, X, out;
-    int d, model;
-    if (!PyArg_ParseTuple(args, "y*y*iiw*", &theta, &X, &d, &model, &out)) return NULL;
+    PyObject *otheta, *oX, *oout;
+    int d, model, ok = 0;
+    if (!PyArg_ParseTuple(args, "OOiiO", &otheta, &oX, &d, &model, &oout)) return NULL;
+    arrays A = {.held = 0};
     layout L;
-    Py_ssize_t n = 0;
-    int ok = get_problem(&theta, &X, d, model, &L, &n);
-    if (ok && out.len != (Py_ssize_t)sizeof(double) * n) {
-        PyErr_SetString(PyExc_ValueError, "out must hold n float64 values");
-        ok = 0;
-    }
-    if (ok) {
-        const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
-        double *r = (double *)out.buf;
+    const double *x;
+    double *th;
+    Py_ssize_t n;
+    const Py_buffer *vr;
+    if (take_problem(&A, otheta, oX, d, model, 0, &L, &x, &th, &n) && (vr = take(&A, oout, "out", 1, 1, n, -1))) {
+        double *r = (double *)vr->buf;
         Py_BEGIN_ALLOW_THREADS
         distances_any(&L, th, x, n, r);
         Py_END_ALLOW_THREADS
+        ok = 1;
     }
-    PyBuffer_Release(&theta);
-    PyBuffer_Release(&X);
-    PyBuffer_Release(&out);
+    release(&A);
     if (!ok) return NULL;
     Py_RETURN_NONE;
 }
 
 static PyObject *py_jacobian(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer theta, X, r, J;
-    int d, model;
-    if (!PyArg_ParseTuple(args, "y*y*iiw*w*", &theta, &X, &d, &model, &r, &J)) return NULL;
+    PyObject *otheta, *oX, *o_r, *oJ;
+    int d, model, ok = 0;
+    if (!PyArg_ParseTuple(args, "OOiiOO", &otheta, &oX, &d, &model, &o_r, &oJ)) return NULL;
+    arrays A = {.held = 0};
     layout L;
-    Py_ssize_t n = 0;
-    int ok = get_problem(&theta, &X, d, model, &L, &n);
-    if (ok && (r.len != (Py_ssize_t)sizeof(double) * n || J.len != (Py_ssize_t)sizeof(double) * n * L.p)) {
-        PyErr_SetString(PyExc_ValueError, "r must hold n and J p * n float64 values");
-        ok = 0;
-    }
-    if (ok) {
-        const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
-        double *rr = (double *)r.buf, *JJ = (double *)J.buf;
+    const double *x;
+    double *th;
+    Py_ssize_t n;
+    const Py_buffer *vr, *vJ;
+    if (take_problem(&A, otheta, oX, d, model, 0, &L, &x, &th, &n) && (vr = take(&A, o_r, "r", 1, 1, n, -1)) &&
+        (vJ = take(&A, oJ, "J", 1, 2, L.p, n))) {
+        double *rr = (double *)vr->buf, *JJ = (double *)vJ->buf;
         Py_BEGIN_ALLOW_THREADS
         jacobian_any(&L, th, x, n, rr, JJ);
         Py_END_ALLOW_THREADS
+        ok = 1;
     }
-    PyBuffer_Release(&theta);
-    PyBuffer_Release(&X);
-    PyBuffer_Release(&r);
-    PyBuffer_Release(&J);
+    release(&A);
     if (!ok) return NULL;
     Py_RETURN_NONE;
 }
 
 static PyObject *py_objective(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer theta, X;
+    PyObject *otheta, *oX, *out = NULL;
     int d, model, loss;
     double sigma, tau, log_gain0, gain_sigma;
-    if (!PyArg_ParseTuple(args, "y*y*iiidddd", &theta, &X, &d, &model, &loss, &sigma, &tau, &log_gain0, &gain_sigma))
+    if (!PyArg_ParseTuple(args, "OOiiidddd", &otheta, &oX, &d, &model, &loss, &sigma, &tau, &log_gain0, &gain_sigma))
         return NULL;
+    arrays A = {.held = 0};
     layout L;
-    Py_ssize_t n = 0;
-    int ok = get_problem(&theta, &X, d, model, &L, &n);
-    if (ok && (loss < LINEAR || loss > TUKEY)) {
-        PyErr_Format(PyExc_ValueError, "loss must be 0, 1 or 2 (got %d)", loss);
-        ok = 0;
-    }
-    double f = 0.0;
-    if (ok) {
+    const double *x;
+    double *th;
+    Py_ssize_t n;
+    if (take_problem(&A, otheta, oX, d, model, 0, &L, &x, &th, &n) && check_loss(loss)) {
         L.tau = tau;
         L.log_gain0 = log_gain0;
         L.gain_sigma = gain_sigma;
-        const double *th = (const double *)theta.buf, *x = (const double *)X.buf;
+        double f;
         Py_BEGIN_ALLOW_THREADS
         f = objective(&L, th, x, n, loss, sigma, NULL);
         Py_END_ALLOW_THREADS
+        out = PyFloat_FromDouble(f);
     }
-    PyBuffer_Release(&theta);
-    PyBuffer_Release(&X);
-    if (!ok) return NULL;
-    return PyFloat_FromDouble(f);
+    release(&A);
+    return out;
 }
 
 static PyMethodDef methods[] = {

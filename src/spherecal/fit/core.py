@@ -181,7 +181,9 @@ def prior_of(prep: Prepared, opts: FitOptions) -> geometric.Prior:
     g = opts.gain_prior_width
     if g and opts.field is not None:
         nominal = opts.nominal_gain or 1.0
-        return geometric.Prior(opts.prior, float(np.log(opts.field / prep.s / nominal)), g)
+        log_gain0 = float(np.log(opts.field / prep.s / nominal))
+        if np.isfinite(log_gain0):  # (a degenerate scale is refused by the checks, not here)
+            return geometric.Prior(opts.prior, log_gain0, g)
     return geometric.Prior(opts.prior)
 
 

@@ -254,8 +254,8 @@ def _compiled(X: np.ndarray) -> bool:
 
 
 def _kernel_columns(X: np.ndarray) -> np.ndarray:
-    """X as the kernels take it: C-contiguous float64 (a copy only when it is not already)."""
-    return np.ascontiguousarray(X, dtype=float) if _kernels is not None else X
+    """X as the kernels take it: C-contiguous, aligned float64 (a copy only when it is not already)."""
+    return np.require(X, dtype=float, requirements=["C", "A"]) if _kernels is not None else X
 
 
 def _jacobian_of(surface: tuple, model: str) -> np.ndarray:
@@ -314,6 +314,14 @@ class Prior:
     tau: float | None = 0.1
     log_gain0: float | None = None
     gain_sigma: float | None = None
+
+    def __post_init__(self):
+        # a NaN or infinite tau turns the isotropy prior off (as None does); a gain prior is either
+        # off (None) or finite: a NaN objective from it would stop every refinement at its start
+        for name in ("log_gain0", "gain_sigma"):
+            v = getattr(self, name)
+            if v is not None and not np.isfinite(v):
+                raise ValueError(f"Prior.{name}: expected a finite number or None, found {v!r}")
 
 
 def _as_prior(prior) -> Prior:
@@ -530,7 +538,7 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
         theta = np.array(theta, dtype=float)  # updated in place by the kernel
         f, it, converged = _kernels.lm(theta, X, d, _MODEL_CODE[model], _LOSS_CODE[loss], float(sigma),
                                        *_prior_arguments(prior), int(max_iter), float(tol), float(ftol))
-        return theta, f, it, converged
+        return theta, f, it, converged and bool(np.isfinite(f))
     lam = 1e-3
     f, surface = _objective(theta, X, model, loss, sigma, prior)
     it = 0
@@ -569,7 +577,7 @@ def _lm(x, model, theta, loss, sigma, prior, max_iter=100, tol=1e-12, ftol=1e-15
         if small or (f_old - f) <= ftol * max(f_old, 1e-300):
             converged = True
             break
-    return theta, f, it, converged
+    return theta, f, it, converged and bool(np.isfinite(f))
 
 
 def least_squares(x: np.ndarray, model: str, theta0: np.ndarray, sigma: float, prior) -> Refined:
