@@ -87,6 +87,10 @@ def _resolve(name: str, modules: set) -> str:
     return name
 
 
+# compiled extension modules (no .py file) and the one module whose private implementation each is
+PRIVATE_EXTENSIONS = {"spherecal.fit._kernels": "spherecal.fit.geometric"}
+
+
 def test_layers_and_private_names():
     mods = dict(_modules())
     problems = []
@@ -103,7 +107,8 @@ def test_layers_and_private_names():
                     if tp not in (me, "foundation") and tp not in ALLOWED.get(me, set()) and me != "__init__":
                         problems.append(f"{path.relative_to(ROOT)}:{line}: {me} imports {tp} ({sub})")
                     continue
-                if n.startswith("_") and not n.startswith("__") and t != mod:
+                if n.startswith("_") and not n.startswith("__") and t != mod and \
+                        PRIVATE_EXTENSIONS.get(sub) != mod:
                     problems.append(f"{path.relative_to(ROOT)}:{line}: imports the private name {n} from {t}")
             tp = _package(t)
             if names and all(f"{t}.{n}" in mods for n in names):
