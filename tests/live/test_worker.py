@@ -112,16 +112,19 @@ def test_sigint_leaves_the_worker_quiet_and_working(worker, capfd):
     assert "KeyboardInterrupt" not in capfd.readouterr().err
 
 
-def test_close_ends_a_running_fit_at_once(capfd):
+def test_close_ends_a_running_fit_at_once(capfd, monkeypatch):
     """Stopping the server never waits for a fit: close() ends the worker, the call waiting on it
     raises a SpherecalError (no BrokenProcessPool, nothing printed), later calls raise too."""
+    # a fit that lasts: 3 x 10^6 readings all refined, on the numpy path (the worker inherits the
+    # environment): about 7 s here (1.4 s per 10^6 with the compiled kernels)
+    monkeypatch.setenv("SPHERECAL_NO_KERNELS", "1")
     w = FitProcess()
-    x = simulate.simulate(1_000_000, field=50.0, offset=(0.3, -0.2, 0.5), scale=(1.1, 0.9, 1.0), seed=4).raw
+    x = simulate.simulate(3_000_000, field=50.0, offset=(0.3, -0.2, 0.5), scale=(1.1, 0.9, 1.0), seed=4).raw
     box = {}
 
     def call():
         try:
-            box["cal"] = w(x, "magnetometer", {"max_refine": len(x)})  # about 8 s of fitting alone
+            box["cal"] = w(x, "magnetometer", {"max_refine": len(x)})
         except BaseException as exc:  # noqa: BLE001 - the test looks at what was raised
             box["exc"] = exc
 
