@@ -48,6 +48,24 @@ def test_outlier_share_is_of_every_reading_streamed():
     assert f"({share:.1f} %)" in warning
 
 
+@pytest.mark.parametrize("block", [174762, 65536, 7777])
+def test_the_streamed_screen_does_not_depend_on_where_blocks_end(block):
+    # the first pass's uniform sample is the same set of readings whatever the blocks (one stream of
+    # random keys), but it was kept in an order that depended on where blocks ended, and the screen's
+    # random subsets on that order: three sensors interleaved in 174 762-row blocks were fitted to a
+    # planar circle of radius 10^6 counts (2 % coverage) with exit 0, where other block sizes refused
+    from spherecal.errors import InsufficientDataError
+
+    parts = [simulate(70000, seed=k, scale=(1.05, 0.97, 1.0), offset=(3.0, -2.0, 1.0), counts_per_unit=cpu,
+                      noise=0.004).raw for k, cpu in enumerate((1000.0, 8000.0, 60000.0))]
+    x = np.empty((210000, 3))
+    for k, p in enumerate(parts):
+        x[k::3] = p
+    x = np.round(x)
+    with pytest.raises(InsufficientDataError, match=r"mixed: 6[5-9] % of the 210000 usable readings"):
+        fit_stream(lambda: (x[i:i + block] for i in range(0, len(x), block)))
+
+
 def test_interleaved_sensors_streamed_are_refused_as_mixed():
     # the streamed fit's M-estimator judges only its spread subsample; the share it sets aside over every
     # reading is estimated on the first pass's uniform sample, so the file is refused as in memory

@@ -170,6 +170,8 @@ class UniformSample:
         self.rng = np.random.default_rng(seed)
         self.keys = np.zeros(0)
         self.rows = np.zeros((0, 3))
+        self.index = np.zeros(0, dtype=np.int64)  # of each kept reading among the usable ones, in stream order
+        self.seen = 0
 
     def add(self, block) -> None:
         """A block: a (k, 3) array, or a lazy block (``all_usable`` True, ``len()`` and
@@ -186,18 +188,28 @@ class UniformSample:
         if not n:
             return
         k = self.rng.random(n)
+        idx = self.seen + np.arange(n, dtype=np.int64)
+        self.seen += n
         if len(self.keys) >= self.capacity:  # only keys below the largest kept can enter
             enter = k < self.keys.max()
-            k = k[enter]
+            k, idx = k[enter], idx[enter]
             x = block.rows(np.flatnonzero(enter)) if lazy else x[enter]
         elif lazy:
             x = np.asarray(block, dtype=float)
         K = np.concatenate([self.keys, k])
         R = np.concatenate([self.rows, x])
+        index = np.concatenate([self.index, idx])
         if len(K) > self.capacity:
             keep = np.argpartition(K, self.capacity - 1)[:self.capacity]
-            K, R = K[keep], R[keep]
-        self.keys, self.rows = K, R
+            K, R, index = K[keep], R[keep], index[keep]
+        self.keys, self.rows, self.index = K, R, index
+
+    def ordered(self) -> np.ndarray:
+        """The sample's readings in stream order (as the in-memory screen sees its readings): the
+        same array whatever the blocks were. The keys are one random stream over the readings, so
+        the same readings are kept, but :meth:`add` keeps them in an order that depends on where
+        blocks end, and the screen's random subsets depend on the order."""
+        return self.rows[np.argsort(self.index, kind="stable")]
 
 
 MAX_REJECTED_ROWS = 100_000  # row numbers of screened readings kept for the report (all are counted)
@@ -227,7 +239,7 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
     rejected, n_rejected, n_dropped = [], 0, 0
     if robust:
         if len(sample.rows) >= screen_mod.MIN_READINGS:
-            sc = screen_mod.screen(sample.rows, seed=seed, quick=False)
+            sc = screen_mod.screen(sample.ordered(), seed=seed, quick=False)
         if sc is not None and sc.centre is not None:
             res = SpreadReservoir(sc.centre, sc.matrix, max_refine, seed)
         else:
@@ -286,5 +298,5 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
     prep = Prepared(rows, index, n_total, acc.n_dropped, c, s, Sn, basis=basis,
                     rejected=np.asarray(rejected, dtype=np.int64),
                     start=(sc.centre, sc.matrix) if sc is not None and sc.centre is not None else None,
-                    n_rejected=n_rejected, sample=sample.rows if robust and len(sample.rows) else None)
+                    n_rejected=n_rejected, sample=sample.ordered() if robust and len(sample.rows) else None)
     return fit_prepared(prep, opts, start=start, metadata=metadata)
