@@ -171,8 +171,10 @@ assert spherecal.__file__.startswith(sys.argv[1])
 from spherecal.simulate import simulate
 from accuracy import BOARD
 from speed import bare_li_griffiths, median_ms
+from spherecal.fit import geometric
 x = simulate(1500, seed=0, **BOARD).raw
-print(json.dumps({{"lg": median_ms(lambda: bare_li_griffiths(x)), "fit": median_ms(lambda: spherecal.fit(x))}}))
+print(json.dumps({{"lg": median_ms(lambda: bare_li_griffiths(x)), "fit": median_ms(lambda: spherecal.fit(x)),
+                  "kernels": getattr(geometric, "KERNELS", "numpy")}}))
 """
 
 
@@ -189,7 +191,8 @@ def against(rev: str, rounds: int) -> list[dict]:
             r = subprocess.run([sys.executable, "-c", AT_REVISION.format(bench=str(common.BENCH)), str(src)],
                                capture_output=True, text=True, check=True)
             m = json.loads(r.stdout)
-            rows.append({"round": k + 1, "tree": name, "lg_ms": m["lg"], "fit_ms": m["fit"], "ratio": m["fit"] / m["lg"]})
+            rows.append({"round": k + 1, "tree": name, "kernels": m["kernels"], "lg_ms": m["lg"], "fit_ms": m["fit"],
+                         "ratio": m["fit"] / m["lg"]})
     return rows
 
 
@@ -209,8 +212,8 @@ def main():
     if a.against:
         rows = against(a.against, a.rounds)
         common.save("speed_against.json", rows)
-        print(common.md_table(rows, ["round", "tree", "lg_ms", "fit_ms", "ratio"],
-                              ["round", "tree", "bare Li-Griffiths ms", "spherecal.fit ms", "× bare"]))
+        print(common.md_table(rows, ["round", "tree", "kernels", "lg_ms", "fit_ms", "ratio"],
+                              ["round", "tree", "inner loop", "bare Li-Griffiths ms", "spherecal.fit ms", "× bare"]))
         return
     inproc = in_process([])
     print(common.md_table(inproc, ["what", "ms", "ratio"], ["one fit of 1500 readings, in process", "ms (median of 20)",

@@ -48,16 +48,23 @@ COUNT = ("import sys, contextlib, io; from spherecal.cli.main import main\n"
 
 
 def export(rev: str, compiled: bool) -> Path:
-    """``src`` of ``rev`` under bench/out/startup/<sha>-<pyc|source>/, made once."""
+    """``src`` of ``rev`` under bench/out/startup/<sha>-<pyc|source>/, made once; with its compiled
+    kernels built in place when the revision has them (``setup.py``), as ``pip install`` builds them."""
     sha = subprocess.run(["git", "rev-parse", "--short=10", rev], cwd=common.ROOT, capture_output=True, text=True,
                          check=True).stdout.strip()
     root = OUT / f"{sha}-{'pyc' if compiled else 'source'}"
     if not (root / "src" / "spherecal").exists():
         shutil.rmtree(root, ignore_errors=True)
         root.mkdir(parents=True)
-        tar = subprocess.run(["git", "archive", sha, "src"], cwd=common.ROOT, capture_output=True, check=True).stdout
+        files = subprocess.run(["git", "ls-tree", "--name-only", sha], cwd=common.ROOT, capture_output=True,
+                               text=True, check=True).stdout.split()
+        paths = ["src"] + [f for f in ("setup.py", "pyproject.toml") if f in files]
+        tar = subprocess.run(["git", "archive", sha, *paths], cwd=common.ROOT, capture_output=True, check=True).stdout
         with tarfile.open(fileobj=BytesIO(tar)) as t:
             t.extractall(root, filter="data")
+        if (root / "setup.py").exists():
+            subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--inplace"], cwd=root, check=True,
+                           capture_output=True)
         if compiled:
             compileall.compile_dir(str(root / "src"), quiet=1)
     return root / "src"

@@ -18,7 +18,7 @@ from spherecal.fit import geometric
 from spherecal.simulate import simulate
 
 kernels = geometric._kernels
-REQUESTED = os.environ.get("SPHERECAL_NO_KERNELS")
+REQUESTED = os.environ.get("SPHERECAL_NO_KERNELS", "").strip().lower() not in ("", "0", "false", "no")
 # a skip CI accepts (tests/conftest.py): test-all runs the fit's tests a second time on the numpy path
 NUMPY_PATH_REQUESTED = "the numpy path was requested (SPHERECAL_NO_KERNELS)"
 # where no compiler built the extension the tests below skip, and under CI=true such a skip fails

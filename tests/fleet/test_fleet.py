@@ -181,9 +181,10 @@ def test_killed_worker_mid_job_completes(tmp_path):
     cluster.close()
     assert killed and killed[0] not in alive
     assert len(res.rows) == 40 and all(r["status"] == "ok" for r in res.rows), [r["message"] for r in res.rows][:3]
-    # which workers did the rest is the scheduler's race: a fit of 300 readings takes a few ms, so the
-    # surviving worker may finish all 39 batches before the nanny's replacement has started
-    assert all(r["worker"] for r in res.rows)
+    # which live worker did the rest is the scheduler's race (a fit of 300 readings takes a few ms: the
+    # survivor may finish all 39 batches before the nanny's replacement starts), but none came from the
+    # killed one after the kill: only the batch fetched before it can carry its pid
+    assert sum(r["worker"].endswith(f":{killed[0]}") for r in res.rows) <= 1
 
 
 def write_dataset(root, n_devices, n=150):

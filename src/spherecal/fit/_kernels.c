@@ -8,8 +8,9 @@
  *
  * Readings are columns: X is a C-contiguous (d, n) float64 buffer, d = 2 or 3. Parameters theta =
  * (b_1..b_d, m_1..m_k) in the order of geometric.basis(): the diagonal, then the off-diagonal pairs
- * (j, k), j < k, row by row; "sphere" has one m. Nothing is allocated per call; the GIL is released
- * while the readings are processed.
+ * (j, k), j < k, row by row; "sphere" has one m. The GIL is released while the readings are
+ * processed; lm keeps the readings' surface quantities between steps in two stores of 96 bytes per
+ * reading (PyMem_RawMalloc, up to 65 536 readings, freed before it returns), nothing else is allocated.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>

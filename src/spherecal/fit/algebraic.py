@@ -149,9 +149,8 @@ def als_noise_variance(S: np.ndarray) -> tuple[float, np.ndarray]:
     lambda_min decreases through zero at the root; it is found by Newton steps on
     lambda_min(s2) from s2 = 0, whose derivative is v^T (Psi1 + 2 s2 Psi2) v for the eigenvector v, kept inside a
     bisection bracket (a step that leaves the bracket is a bisection), to a bracket of 1e-15 or
-    until lambda_min is zero to working precision (``|lambda_min| <= 1e-13 max|lambda|``: below that
-    its value is the rounding of the eigensolver, and bisecting on its sign only wanders within
-    1e-13 of the root). Returns (sigma2, psi(sigma2)). If psi never turns singular below s2 = 0.25
+    until lambda_min is zero to working precision (``|lambda_min| <= 1e-15 max|lambda|``, a few
+    times the eigensolver's rounding: below that, bisecting on its sign only wanders about the root). Returns (sigma2, psi(sigma2)). If psi never turns singular below s2 = 0.25
     (noise half the radius: nonsense for a sensor), returns (0, S).
     """
     p0, p1, p2 = als_polynomial(S)
@@ -171,7 +170,7 @@ def als_noise_variance(S: np.ndarray) -> tuple[float, np.ndarray]:
             lo = s2
         else:
             hi = s2
-        if abs(f) <= 1e-13 * scale:
+        if abs(f) <= 1e-15 * scale:
             lo = s2  # a root to working precision
             break
         if hi - lo <= 1e-15 * max(hi, 1e-300):

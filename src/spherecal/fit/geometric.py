@@ -94,8 +94,8 @@ try:  # the compiled inner loop (setup.py builds it where a C compiler is found)
     from . import _kernels
 except ImportError:  # pragma: no cover (the numpy path below is the reference and the fallback)
     _kernels = None
-if os.environ.get("SPHERECAL_NO_KERNELS"):  # the numpy path on request (tests, benchmarks)
-    _kernels = None
+if os.environ.get("SPHERECAL_NO_KERNELS", "").strip().lower() not in ("", "0", "false", "no"):
+    _kernels = None  # the numpy path on request (tests, benchmarks)
 #: which implementation of the inner loop runs: "compiled" (``_kernels.c``) or "numpy"
 KERNELS = "numpy" if _kernels is None else "compiled"
 _MODEL_CODE = {"sphere": 0, "axis": 1, "full": 2}
