@@ -146,12 +146,13 @@ def als_polynomial(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def als_noise_variance(S: np.ndarray) -> tuple[float, np.ndarray]:
     """Estimate sigma^2 (normalised units) as the smallest root of lambda_min(psi(s2)) = 0.
 
-    lambda_min decreases through zero at the root; it is found by Newton steps on
-    lambda_min(s2) from s2 = 0, whose derivative is v^T (Psi1 + 2 s2 Psi2) v for the eigenvector v, kept inside a
+    lambda_min decreases through zero at the root; it is found by Newton steps on lambda_min(s2)
+    from s2 = 0, whose derivative is v^T (Psi1 + 2 s2 Psi2) v for the eigenvector v, kept inside a
     bisection bracket (a step that leaves the bracket is a bisection), to a bracket of 1e-15 or
     until lambda_min is zero to working precision (``|lambda_min| <= 1e-15 max|lambda|``, a few
-    times the eigensolver's rounding: below that, bisecting on its sign only wanders about the root). Returns (sigma2, psi(sigma2)). If psi never turns singular below s2 = 0.25
-    (noise half the radius: nonsense for a sensor), returns (0, S).
+    times the eigensolver's rounding: below that, bisecting on its sign only wanders about the
+    root). Returns (sigma2, psi(sigma2)). If psi never turns singular below s2 = 0.25 (noise half
+    the radius: nonsense for a sensor), returns (0, S).
     """
     p0, p1, p2 = als_polynomial(S)
 
