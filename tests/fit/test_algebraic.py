@@ -52,3 +52,17 @@ def test_quadric_that_is_not_an_ellipsoid_is_rejected():
     v = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, -1.0])
     centre, A = algebraic.quadric_to_ellipsoid(v)
     assert np.allclose(centre, 0) and np.allclose(A, np.eye(3))
+
+
+@pytest.mark.parametrize("noise", [1e-2, 1e-4, 1e-6, 1e-7])
+def test_als_noise_variance_resolves_clean_clouds(noise):
+    """The ALS root is found down to noise of 1e-7 of the radius (its stopping rule is a few times
+    the eigensolver's rounding; at 1e-13 it returned 0 below about 3e-7)."""
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(20000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    x = v + noise * rng.normal(size=v.shape)
+    c = x.mean(axis=0)
+    s = np.sqrt(np.mean(np.sum((x - c) ** 2, axis=1)))
+    s2, _ = algebraic.als_noise_variance(algebraic.moment_matrix((x - c) / s))
+    assert np.sqrt(s2) * s == pytest.approx(noise, rel=0.05)
