@@ -144,3 +144,26 @@ def test_devices_are_written_straight_through(tmp_path):
     assert output.check_target("/dev/null") == output.Path("/dev/null")
     output.atomic_write("/dev/null", "nothing")
     assert _temps(output.Path("/dev")) == []
+
+
+def test_a_dash_is_not_a_file_name(tmp_path, monkeypatch):
+    """``-o -`` used to write a file named "-": it is refused with the way to standard output."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(InputError, match=r"-o -: expected a file name; for standard output give -o /dev/stdout"):
+        output.check_target("-", what="-o")
+    assert not (tmp_path / "-").exists()
+    assert output.is_device("/dev/null") and not output.is_device(tmp_path / "x.csv")
+
+
+def test_simulate_to_a_pipe_keeps_its_message_off_the_csv():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "spherecal", "simulate", "-n", "4", "-o", "/dev/stdout"],
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert r.returncode == 0
+    assert r.stdout.splitlines()[0] == "x,y,z,outlier" and len(r.stdout.splitlines()) == 5
+    assert "wrote 4 readings to /dev/stdout" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "spherecal", "simulate", "-n", "4", "-o", "-"], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "for standard output give -o /dev/stdout" in r.stderr

@@ -77,6 +77,11 @@ def _same(a: Path, b) -> bool:
         return _real(a) == _real(b)
 
 
+def is_device(path) -> bool:
+    """True for a target written straight through rather than as a file: /dev/stdout, /dev/null, a pipe."""
+    return _is_special(Path(path))
+
+
 def check_target(path, *, what: str = "-o", inputs: Iterable = (), check: Callable | None = None) -> Path:
     """Validate one output target before anything is written; returns it as a Path.
 
@@ -84,6 +89,8 @@ def check_target(path, *, what: str = "-o", inputs: Iterable = (), check: Callab
     ``check(path)`` may raise an InputError for a format it cannot write."""
     if path is None or str(path).strip() == "":
         raise InputError(f"{what}: expected a file name, found an empty one")
+    if str(path).strip() == "-":  # the Unix shorthand for standard output: never a file named "-"
+        raise InputError(f"{what} -: expected a file name; for standard output give {what} /dev/stdout")
     p = Path(path)
     if _is_special(p):  # /dev/stdout, /dev/null, a pipe: written straight through
         if not os.access(p, os.W_OK):

@@ -8,6 +8,7 @@ holds both true calibrations and the gyroscope bias.
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
@@ -111,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         np.savetxt(out, np.column_stack([sim.raw, sim.outlier.astype(int)]), delimiter=",", fmt=[fmt, fmt, fmt, "%d"])
     if args.truth:
         sim.truth.save(args.truth)
-    print(f"wrote {len(sim.raw)} readings to {args.output}" + (f" and the truth to {args.truth}" if args.truth else ""))
+    _say(args, f"wrote {len(sim.raw)} readings to {args.output}" + (f" and the truth to {args.truth}" if args.truth else ""))
     return 0
 
 
@@ -165,9 +166,9 @@ def run_board(args: argparse.Namespace) -> int:
     if args.truth:
         with common.output(args.truth, "--truth") as out:
             out.write(strict_json(sim.truth_dict(), indent=2) + "\n")
-    print(f"wrote {len(sim.t)} readings ({s['n_poses']} still poses after {sim.init_time:g} s still, "
+    _say(args, f"wrote {len(sim.t)} readings ({s['n_poses']} still poses after {sim.init_time:g} s still, "
           f"{sim.fs:g} Hz) to {args.output}" + (f" and the truth to {args.truth}" if args.truth else ""))
-    print(f"  accelerometer counts ({s['lsb_per_g']:g} LSB/g), gyroscope rad/s (bias {s['gyro_bias']}), magnetometer uT "
+    _say(args, f"  accelerometer counts ({s['lsb_per_g']:g} LSB/g), gyroscope rad/s (bias {s['gyro_bias']}), magnetometer uT "
           f"({s['field_uT']:g} uT at {s['inclination']:g} deg inclination, rotated {s['misalignment']} deg roll, pitch, "
           "yaw from the accelerometer)")
     return 0
@@ -195,6 +196,14 @@ def _vehicle(args: argparse.Namespace) -> int:
         meta = {"gyro_bias": sim.gyro_bias.tolist(), "mag_to_gyro": sim.mag_to_gyro.tolist(),
                 "simulation": sim.settings}
         sim.truth.replace(metadata=meta, gyro_bias=sim.gyro_bias, mag_to_gyro=sim.mag_to_gyro).save(args.truth)
-    print(f"wrote {len(sim.raw)} readings ({seconds:g} s of {args.vehicle}) to {args.output}"
+    _say(args, f"wrote {len(sim.raw)} readings ({seconds:g} s of {args.vehicle}) to {args.output}"
           + (f" and the truth to {args.truth}" if args.truth else ""))
     return 0
+
+
+def _say(args: argparse.Namespace, message: str) -> None:
+    """What was written: on standard output, or on standard error when the readings go there
+    (``-o /dev/stdout``, a pipe), so that the CSV stays a CSV."""
+    from ..output import is_device
+
+    print(message, file=sys.stderr if is_device(args.output) else sys.stdout)
