@@ -28,6 +28,17 @@ def test_simulated_log_poses_found():
         assert len(labels) == 1 and -1 not in labels
 
 
+def test_an_init_time_longer_than_the_log_is_refused():
+    """The still reference came from the whole log, motion included, when --init-time exceeded it."""
+    from spherecal.errors import InputError
+
+    sim = simulate_pair(n_poses=8, per_pose=150, seed=2)  # 15.5 s, the first pose still from the start
+    with pytest.raises(InputError, match=r"init_time \(--init-time\): 10000 s of stillness .* longer than the log "
+                                         r"\(15.5 s at 100 Hz\)"):
+        detect_still(sim.acc_raw, sim.fs, init_time=1e4)
+    assert len(detect_still(sim.acc_raw, sim.fs, init_time=1.0).poses) == 8  # within the log: as before
+
+
 def test_bundled_mpu6050_session():
     rec = read(BUNDLED / "mpu6050_static_poses.csv", columns="ax,ay,az")
     gyro = read(BUNDLED / "mpu6050_static_poses.csv", columns="gx,gy,gz").xyz

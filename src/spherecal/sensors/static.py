@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InsufficientDataError
+from ..errors import InputError, InsufficientDataError
 from ..fit import coverage
 
 
@@ -188,6 +188,11 @@ def detect_still(acc: np.ndarray, fs: float, *, gyro: np.ndarray | None = None, 
     w = max(3, int(round(window * fs)))
     var = moving_variance(a, w)
     det = np.sqrt(np.sum(var * var, axis=1))
+    if init_time and init_time * fs > len(a):
+        raise InputError(
+            f"init_time (--init-time): {init_time:g} s of stillness at the start is longer than the log "
+            f"({len(a) / fs:g} s at {fs:g} Hz): the still reference would include the motion; give the seconds the "
+            "device lay still before it was first moved, or leave the option out (the quietest 5 % is used)")
     if init_time:
         ni = int(init_time * fs)
         ref = float(np.median(det[w:max(ni - w, w + 1)])) if ni > 3 * w else float(np.percentile(det, 5))
