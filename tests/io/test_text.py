@@ -101,3 +101,14 @@ def test_npy(tmp_path):
     a = np.random.default_rng(1).normal(size=(50, 3))
     np.save(tmp_path / "a.npy", a)
     assert np.array_equal(read(tmp_path / "a.npy").xyz, a)
+
+
+def test_carriage_return_only_files_are_named_as_such(tmp_path):
+    """Classic Mac OS line ends (CR alone): one clear message with the conversion, not a bad 'line 2'."""
+    p = tmp_path / "old_mac.csv"
+    p.write_bytes(b"x,y,z\r1,2,3\r4,5,6\r7,8,9\r")
+    with pytest.raises(InputError, match=r"carriage return alone .* tr '\\r' '\\n'"):
+        read(p)
+    q = tmp_path / "windows.csv"  # CR LF is fine
+    q.write_bytes(b"x,y,z\r\n1,2,3\r\n4,5,6\r\n")
+    assert read(q).xyz.shape == (2, 3)

@@ -78,6 +78,9 @@ def sniff(path) -> TableInfo:
     if b"\x00" in head:
         raise InputError(f"{p}: this is a binary file, expected text with one reading per line "
                          "(for flight logs and bags see the readers in spherecal.io)")
+    if b"\n" not in head and head.count(b"\r") >= 2:  # several lines, none ended by a line feed
+        raise InputError(f"{p}: the lines end with a carriage return alone (the classic Mac OS format), where a "
+                         "line feed is expected; convert the file first, e.g. tr '\\r' '\\n' < old.csv > new.csv")
     bom = 3 if head.startswith(b"\xef\xbb\xbf") else 0  # Excel's "CSV UTF-8" starts with a byte-order mark
     text = head[bom:].decode("utf-8", errors="replace")
     lines = text.splitlines(keepends=True)
