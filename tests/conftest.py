@@ -12,6 +12,21 @@ BUNDLED = ROOT / "src" / "spherecal" / "data"
 BOARD = dict(scale=(1.08, 0.95, 1.02), cross=(0.03, -0.02, 0.015), misalignment=(1, -2, 3), offset=(0.3, -0.2, 0.5))
 
 
+def interleaved_sensors(n_each: int):
+    """Three sensors' rows interleaved in one file (1000, 8000 and 60000 counts per unit, rounded to
+    counts): what a logger mixing its columns writes; every fit must refuse it as ``mixed``."""
+    import numpy as np
+
+    from spherecal.simulate import simulate
+
+    parts = [simulate(n_each, seed=k, scale=(1.05, 0.97, 1.0), offset=(3.0, -2.0, 1.0), counts_per_unit=cpu,
+                      noise=0.004).raw for k, cpu in enumerate((1000.0, 8000.0, 60000.0))]
+    x = np.empty((3 * n_each, 3))
+    for k, p in enumerate(parts):
+        x[k::3] = p
+    return np.round(x)
+
+
 def in_ci() -> bool:
     """True under CI=true (or any CI value but "false"/"0"): nothing may be skipped then."""
     return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")

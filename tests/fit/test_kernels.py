@@ -36,12 +36,26 @@ def test_the_compiled_kernels_are_built():
     assert geometric.KERNELS == "compiled"
 
 
+class _Paths:
+    """``numpy_path(True)`` runs what follows on the numpy implementation, ``numpy_path(False)`` on the
+    compiled one; ``numpy_path.both(call)`` gives ``call()`` on each: (numpy result, compiled result)."""
+
+    def __init__(self, monkeypatch):
+        self._monkeypatch = monkeypatch
+
+    def __call__(self, on: bool):
+        self._monkeypatch.setattr(geometric, "_kernels", None if on else kernels)
+
+    def both(self, call):
+        self(True)
+        reference = call()
+        self(False)
+        return reference, call()
+
+
 @pytest.fixture
 def numpy_path(monkeypatch):
-    """Run the block with the numpy implementation."""
-    def use(on: bool):
-        monkeypatch.setattr(geometric, "_kernels", None if on else kernels)
-    return use
+    return _Paths(monkeypatch)
 
 
 def _problem(rng, d, model, outliers=0.0):
@@ -70,11 +84,8 @@ def test_lm_matches_numpy(d, model, loss, prior, numpy_path):
     rng = np.random.default_rng([d, len(model), len(loss), prior])
     x, theta0 = _problem(rng, d, model, outliers=0.1 if loss != "linear" else 0.0)
     sigma = 0.01
-    out = {}
-    for name, on in (("numpy", True), ("compiled", False)):
-        numpy_path(on)
-        out[name] = geometric._lm(x, model, theta0.copy(), loss, sigma, PRIORS[prior], 100, 1e-12, 1e-15)
-    (tn, fn, itn, cn), (tc, fc, itc, cc) = out["numpy"], out["compiled"]
+    (tn, fn, itn, cn), (tc, fc, itc, cc) = numpy_path.both(
+        lambda: geometric._lm(x, model, theta0.copy(), loss, sigma, PRIORS[prior], 100, 1e-12, 1e-15))
     # theta in normalised coordinates (radius 1): the two stop within rounding of the same optimum
     # (a Huber objective is flat to 1e-15 over ~1e-9 of theta near it)
     np.testing.assert_allclose(tc, tn, rtol=0, atol=1e-7)
@@ -90,10 +101,7 @@ def test_distances_match_numpy(d, model, numpy_path):
     rng = np.random.default_rng([d, len(model)])
     x, theta0 = _problem(rng, d, model)
     X = geometric._columns(x)
-    numpy_path(True)
-    ref = geometric.distances_of_columns(theta0, X, model)
-    numpy_path(False)
-    got = geometric.distances_of_columns(theta0, X, model)
+    ref, got = numpy_path.both(lambda: geometric.distances_of_columns(theta0, X, model))
     np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-15)
 
 
@@ -110,11 +118,8 @@ def test_lm_degenerate_starts_match_numpy(bad, numpy_path):
         theta0[0] = np.inf
     else:
         theta0[3:] = 0.0  # M = 0: every distance -1/1e-12
-    out = {}
-    for name, on in (("numpy", True), ("compiled", False)):
-        numpy_path(on)
-        out[name] = geometric._lm(x, "full", theta0.copy(), "tukey", 0.01, 0.1, 100, 1e-12, 1e-15)
-    (tn, fn, itn, cn), (tc, fc, itc, cc) = out["numpy"], out["compiled"]
+    (tn, fn, itn, cn), (tc, fc, itc, cc) = numpy_path.both(
+        lambda: geometric._lm(x, "full", theta0.copy(), "tukey", 0.01, 0.1, 100, 1e-12, 1e-15))
     np.testing.assert_array_equal(np.isfinite(tc), np.isfinite(tn))
     np.testing.assert_allclose(tc[np.isfinite(tc)], tn[np.isfinite(tn)], atol=1e-9)
     assert (itc, cc) == (itn, cn)
@@ -129,11 +134,7 @@ def test_whole_fit_matches_numpy(case, numpy_path):
     kw.update({"outliers": dict(outliers=0.05), "partial": dict(coverage="cap", cap_angle=70.0),
                "planar": dict(coverage="yaw")}.get(case, {}))
     x = simulate(**kw).raw
-    cals = {}
-    for name, on in (("numpy", True), ("compiled", False)):
-        numpy_path(on)
-        cals[name] = spherecal.fit(x, checks=False)
-    a, b = cals["numpy"], cals["compiled"]
+    a, b = numpy_path.both(lambda: spherecal.fit(x, checks=False))
     assert a.model == b.model
     field = a.field
     np.testing.assert_allclose(b.offset, a.offset, atol=1e-7 * field)
@@ -255,9 +256,6 @@ def test_lm_beyond_the_kept_surface_store(numpy_path):
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     x = v * np.array([1.05, 0.97, 1.0]) + np.array([0.1, -0.05, 0.02]) + 0.003 * rng.normal(size=(70000, 3))
     theta0 = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
-    out = {}
-    for name, on in (("numpy", True), ("compiled", False)):
-        numpy_path(on)
-        out[name] = geometric._lm(x, "full", theta0.copy(), "tukey", 0.003, 0.1, 100, 1e-12, 1e-15)
-    np.testing.assert_allclose(out["compiled"][0], out["numpy"][0], atol=1e-9)
-    assert out["compiled"][3] == out["numpy"][3]
+    ref, got = numpy_path.both(lambda: geometric._lm(x, "full", theta0.copy(), "tukey", 0.003, 0.1, 100, 1e-12, 1e-15))
+    np.testing.assert_allclose(got[0], ref[0], atol=1e-9)
+    assert got[3] == ref[3]

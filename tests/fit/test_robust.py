@@ -6,7 +6,7 @@ import pytest
 import spherecal
 from spherecal import InputError, InsufficientDataError
 from spherecal.simulate import simulate
-from tests.conftest import BOARD, shared
+from tests.conftest import BOARD, interleaved_sensors, shared
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -254,12 +254,7 @@ def test_pre_normalised_readings_are_warned():
 def test_interleaved_sensors_are_refused_as_mixed():
     # three sensors' rows interleaved (1000, 8000 and 60000 counts per unit): a fit finds one of them
     # and sets the other two thirds aside; that describes a minority of the readings, not a calibration
-    parts = [simulate(20000, seed=k, scale=(1.05, 0.97, 1.0), offset=(3.0, -2.0, 1.0), counts_per_unit=cpu,
-                      noise=0.004).raw for k, cpu in enumerate((1000.0, 8000.0, 60000.0))]
-    x = np.empty((60000, 3))
-    for k, p in enumerate(parts):
-        x[k::3] = p
-    x = np.round(x)
+    x = interleaved_sensors(20000)
     with pytest.raises(InsufficientDataError, match=r"mixed: 67 % of the 60000 usable readings"):
         spherecal.fit(x)
     cal = spherecal.fit(x, checks=False)  # the reason becomes a warning; the fit is the 8000-count sensor's

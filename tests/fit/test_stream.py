@@ -7,7 +7,7 @@ import spherecal
 from spherecal.fit.stream import MomentAccumulator, fit_stream
 from spherecal.fit import algebraic
 from spherecal.simulate import simulate
-from tests.conftest import BOARD
+from tests.conftest import BOARD, interleaved_sensors
 
 
 def test_moments_transform_exactly():
@@ -56,12 +56,7 @@ def test_the_streamed_screen_does_not_depend_on_where_blocks_end(block):
     # planar circle of radius 10^6 counts (2 % coverage) with exit 0, where other block sizes refused
     from spherecal.errors import InsufficientDataError
 
-    parts = [simulate(70000, seed=k, scale=(1.05, 0.97, 1.0), offset=(3.0, -2.0, 1.0), counts_per_unit=cpu,
-                      noise=0.004).raw for k, cpu in enumerate((1000.0, 8000.0, 60000.0))]
-    x = np.empty((210000, 3))
-    for k, p in enumerate(parts):
-        x[k::3] = p
-    x = np.round(x)
+    x = interleaved_sensors(70000)
     with pytest.raises(InsufficientDataError, match=r"mixed: 6[5-9] % of the 210000 usable readings"):
         fit_stream(lambda: (x[i:i + block] for i in range(0, len(x), block)))
 
@@ -71,12 +66,7 @@ def test_interleaved_sensors_streamed_are_refused_as_mixed():
     # reading is estimated on the first pass's uniform sample, so the file is refused as in memory
     from spherecal.errors import InsufficientDataError
 
-    parts = [simulate(20000, seed=k, scale=(1.05, 0.97, 1.0), offset=(3.0, -2.0, 1.0), counts_per_unit=cpu,
-                      noise=0.004).raw for k, cpu in enumerate((1000.0, 8000.0, 60000.0))]
-    x = np.empty((60000, 3))
-    for k, p in enumerate(parts):
-        x[k::3] = p
-    x = np.round(x)
+    x = interleaved_sensors(20000)
     blocks = lambda: (x[i:i + 20000] for i in range(0, len(x), 20000))  # noqa: E731
     with pytest.raises(InsufficientDataError, match=r"mixed: 6[5-9] % of the 60000 usable readings"):
         fit_stream(blocks)

@@ -644,10 +644,19 @@ static int take_problem(arrays *A, PyObject *theta, PyObject *X, int d, int mode
     return 1;
 }
 
-static int check_loss(int loss) {
-    if (loss >= LINEAR && loss <= TUKEY) return 1;
-    PyErr_Format(PyExc_ValueError, "loss must be 0, 1 or 2 (got %d)", loss);
-    return 0;
+/* take_problem, then the loss and the priors of an objective (lm, objective) */
+static int take_fit_problem(arrays *A, PyObject *theta, PyObject *X, int d, int model, int writable_theta, int loss,
+                            double tau, double log_gain0, double gain_sigma, layout *L, const double **x, double **th,
+                            Py_ssize_t *n) {
+    if (!take_problem(A, theta, X, d, model, writable_theta, L, x, th, n)) return 0;
+    if (loss < LINEAR || loss > TUKEY) {
+        PyErr_Format(PyExc_ValueError, "loss must be 0, 1 or 2 (got %d)", loss);
+        return 0;
+    }
+    L->tau = tau;
+    L->log_gain0 = log_gain0;
+    L->gain_sigma = gain_sigma;
+    return 1;
 }
 
 static PyObject *py_lm(PyObject *self, PyObject *args) {
@@ -663,10 +672,7 @@ static PyObject *py_lm(PyObject *self, PyObject *args) {
     const double *x;
     double *th;
     Py_ssize_t n;
-    if (take_problem(&A, otheta, oX, d, model, 1, &L, &x, &th, &n) && check_loss(loss)) {
-        L.tau = tau;
-        L.log_gain0 = log_gain0;
-        L.gain_sigma = gain_sigma;
+    if (take_fit_problem(&A, otheta, oX, d, model, 1, loss, tau, log_gain0, gain_sigma, &L, &x, &th, &n)) {
         double f = 0.0;
         int it = 0, conv = 0;
         if (max_iter < 0) max_iter = 0; /* as numpy's loop: no iteration */
@@ -738,10 +744,7 @@ static PyObject *py_objective(PyObject *self, PyObject *args) {
     const double *x;
     double *th;
     Py_ssize_t n;
-    if (take_problem(&A, otheta, oX, d, model, 0, &L, &x, &th, &n) && check_loss(loss)) {
-        L.tau = tau;
-        L.log_gain0 = log_gain0;
-        L.gain_sigma = gain_sigma;
+    if (take_fit_problem(&A, otheta, oX, d, model, 0, loss, tau, log_gain0, gain_sigma, &L, &x, &th, &n)) {
         double f;
         Py_BEGIN_ALLOW_THREADS
         f = objective(&L, th, x, n, loss, sigma, NULL);

@@ -248,9 +248,9 @@ def distances_of_columns(theta: np.ndarray, X: np.ndarray, model: str) -> np.nda
 
 
 def _compiled(X: np.ndarray) -> bool:
-    """True when the compiled kernels can take readings X (C-contiguous float64 columns, d = 2 or 3;
-    the public functions make their columns so)."""
-    return _kernels is not None and X.dtype == np.float64 and X.flags.c_contiguous and len(X) in (2, 3)
+    """True when the compiled kernels take readings X: columns made by :func:`_kernel_columns` or
+    :func:`_columns` (C-contiguous float64; the kernels check it again) in 2 or 3 dimensions."""
+    return _kernels is not None and len(X) in (2, 3)
 
 
 def _kernel_columns(X: np.ndarray) -> np.ndarray:
