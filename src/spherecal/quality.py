@@ -25,6 +25,76 @@ class EmptyRegion:
         return {"cells": self.cells, "direction": list(self.direction), "around": self.around}
 
 
+CHANGE_KINDS = ("offset", "gain", "offset and gain", "drift", "switching", "states")
+
+
+@dataclass(frozen=True)
+class Change:
+    """A change of the calibration found in a recording (:func:`spherecal.fit.changes.examine`).
+
+    ``kind`` is one of :data:`CHANGE_KINDS`; ``index`` the row (of the input) of the first reading after
+    the change (a drift: its first reading; switching states: the first switch) and ``time`` its
+    time stamp when the recording has one; ``end_index`` / ``end_time`` the last reading a drift or
+    a switching spans; ``size_percent`` the change of |calibrated| it causes, RMS over the readings
+    around it, in % of the field; ``offset_percent`` the move of the offset in % of the field
+    (calibrated frame) and ``axis`` the sensor axis closest to it, ``gain_percent`` the change of the
+    gain (NaN where the readings cannot tell them apart, e.g. a cap of directions); ``count`` the
+    number of switches; ``statistic`` the test statistic of eq. (3) (the likelihood ratio for states).
+    """
+
+    kind: str
+    index: int | None
+    time: float | None
+    size_percent: float
+    offset_percent: float = float("nan")
+    gain_percent: float = float("nan")
+    axis: str = ""
+    end_index: int | None = None
+    end_time: float | None = None
+    count: int = 1
+    statistic: float = float("nan")
+
+    def to_dict(self) -> dict:
+        """The change as strict-JSON values (NaN as None)."""
+        return plain({f.name: getattr(self, f.name) for f in fields(self)})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Change":
+        """A change from :meth:`to_dict`'s output (unknown keys ignored)."""
+        kw = {f.name: d[f.name] for f in fields(cls) if f.name in d}
+        for k in ("size_percent", "offset_percent", "gain_percent", "statistic"):
+            if kw.get(k) is None:
+                kw[k] = float("nan")
+        return cls(**kw)
+
+    def where(self) -> str:
+        """'at reading 1500 (t = 30.00 s)' and, for a span, its end."""
+        def at(i, t):
+            return f"reading {i}" + (f" (t = {t:.2f} s)" if t is not None else "")
+        if self.end_index is not None:
+            return f"from {at(self.index, self.time)} to {at(self.end_index, self.end_time)}"
+        return f"at {at(self.index, self.time)}"
+
+    def describe(self) -> str:
+        """One sentence: what moved, by how much and where."""
+        what = []
+        if np.isfinite(self.offset_percent) and self.offset_percent >= 0.5:
+            what.append(f"the offset by {self.offset_percent:.1f} % of the field"
+                        + (f" (along {self.axis})" if self.axis else ""))
+        if np.isfinite(self.gain_percent) and abs(self.gain_percent) >= 0.5:
+            what.append(f"the gain by {self.gain_percent:+.1f} %")
+        moved = " and ".join(what) if what else "the calibration"
+        size = f"|calibrated| by {self.size_percent:.1f} % of the field"
+        if self.kind == "drift":
+            return f"a drift {self.where()}: {moved} moved steadily, {size} end to end"
+        if self.kind == "switching":
+            return (f"the readings switch {self.count} times between two states {self.where()}: {moved} "
+                    f"differs between them, {size}")
+        if self.kind == "states":
+            return f"the readings fall into two states: {moved} differs between them, {size}"
+        return f"a change {self.where()}: {moved} moved, {size}"
+
+
 GOOD = {"gaps_percent": 15.0, "variance_percent": 4.5, "wobble_percent": 4.0, "fit_error_percent": 5.0}
 
 
@@ -54,6 +124,17 @@ predicted_heading_error_deg, prediction_domain
         Readings over which the residuals stay correlated.
     model_scores, held, warnings, basis
         The ladder's information criterion, parameters held and why, warnings, what was fitted.
+    short_term_noise_percent, model_error_percent, readings_ordered
+        The noise of one reading from the readings' short-term behaviour and the part of the
+        residual it does not explain (included in the predicted errors), both NaN when the readings
+        are not a trajectory in time order (``readings_ordered``; None: not examined).
+    changes, segments
+        The changes of the calibration found along the recording (:class:`Change`, empty on a
+        stationary recording) and its stationary parts as (first row, last row + 1).
+    n_repeated, n_saturated, saturated
+        Rows that repeated the reading before them beyond the sensor's own rate (a stuck logger)
+        and were counted once; readings at a rail of an axis (clipping, or a converter's overflow
+        value), set aside, the rails (axis, value, count) and the rows (``saturated_rows``).
 
     Examples
     --------
@@ -91,6 +172,15 @@ predicted_heading_error_deg, prediction_domain
     advice: str | None = None
     warnings: tuple = ()
     basis: str = "all samples"
+    short_term_noise_percent: float = float("nan")
+    model_error_percent: float = float("nan")
+    readings_ordered: bool | None = None
+    changes: tuple = ()
+    segments: tuple = ()
+    n_repeated: int = 0
+    n_saturated: int = 0
+    saturated: tuple = ()
+    saturated_rows: tuple = ()
 
     @property
     def fit_error_percent(self) -> float:
@@ -113,7 +203,7 @@ predicted_heading_error_deg, prediction_domain
         d = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "empty_regions":
+            if f.name in ("empty_regions", "changes"):
                 v = [r.to_dict() if hasattr(r, "to_dict") else r for r in v]
             d[f.name] = plain(v)
         return d
@@ -133,7 +223,7 @@ predicted_heading_error_deg, prediction_domain
         """
         known = {f.name for f in fields(cls)}
         kw = {k: v for k, v in d.items() if k in known}
-        for k in ("outliers", "cell_counts", "held", "warnings", "offset_std"):
+        for k in ("outliers", "cell_counts", "held", "warnings", "offset_std", "saturated", "saturated_rows"):
             if k in kw and kw[k] is not None:
                 kw[k] = tuple(kw[k])
         if kw.get("covariance"):
@@ -144,8 +234,12 @@ predicted_heading_error_deg, prediction_domain
             kw["empty_regions"] = tuple(
                 EmptyRegion(r["cells"], tuple(r["direction"]), r["around"]) for r in kw["empty_regions"]
             )
+        if kw.get("changes"):
+            kw["changes"] = tuple(Change.from_dict(c) for c in kw["changes"])
+        if kw.get("segments"):
+            kw["segments"] = tuple(tuple(int(v) for v in s) for s in kw["segments"])
         for k, v in list(kw.items()):
-            if v is None and k not in ("advice",):
+            if v is None and k not in ("advice", "readings_ordered"):
                 kw.pop(k)
         return cls(**kw)
 

@@ -208,7 +208,9 @@ def test_overflow_value_of_the_hmc5883l():
     x[::50] = -4096.0  # the HMC5883L's overflow reading, once every 50
     cal = spherecal.fit(x)
     assert np.linalg.norm(cal.offset - sim.truth.offset) < 0.01 * 500
-    assert cal.quality.n_outliers >= 30
+    # the overflow value is the bottom rail of every axis: set aside as saturated, each of them
+    assert cal.quality.n_saturated == 30 and set(cal.quality.saturated_rows) == set(range(0, 1500, 50))
+    assert {r["axis"] for r in cal.quality.saturated} == {"X", "Y", "Z"}
 
 
 def test_a_still_device_is_refused():

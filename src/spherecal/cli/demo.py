@@ -194,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
             res = f"{_pc(q.residual_before_percent)} -> {_pc(q.residual_rms_percent)}"
             pred = _pc(q.predicted_norm_error_percent) if method == "spherecal" else "-"
             act = "(ref.)" if cal is full else _pc(whole_sphere_error(cal, full))
-            outl = str(q.n_outliers) if method == "spherecal" else "-"
+            outl = str(q.n_outliers + q.n_saturated) if method == "spherecal" else "-"
             extra = ""
             if method == "spherecal" and q.coverage_percent < 100:
                 extra = f", {q.coverage_percent:.0f} % covered"
@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
                     notes.append(f"  case {name[0]}: the largest hole ({r.cells} of 100 cells) is around {r.around}: "
                                  f"{q.advice.rsplit(': ', 1)[-1]}")
             if method == "spherecal" and xs is torn:
-                caught = len(set(q.outliers) & set(torn_idx.tolist()))
+                caught = len((set(q.outliers) | set(q.saturated_rows)) & set(torn_idx.tolist()))
                 extra = (f", all {caught} torn set aside" if caught == len(torn_idx)
                          else f", {caught} of {len(torn_idx)} torn set aside")
             print(f"{label:22s}{method:10s}{res:>18s}  {pred:>10s}{act:>9s}  {outl:>8s}  {_verdict(cal, refusals)}{extra}")
@@ -222,7 +222,8 @@ What the numbers mean
               spherecal promises, and it says when it cannot promise much (cases 3 and 4).
   actual      measured on 4000 directions over the whole sphere against spherecal's fit of the whole
               recording (the reference, case 1): an honest fit's actual error is near its predicted one.
-  outliers    readings a high-breakdown screen set aside before the fit and counted (quality.outliers).
+  outliers    readings set aside before the fit and counted: at the limit of an axis (quality.saturated_rows)
+              or far from the ellipsoid a high-breakdown screen finds (quality.outliers).
   verdict     spherecal's refusal rules applied to each method's numbers; the baseline has no checks and
               reports its numbers as they come, so its 'refused' rows are answers it would give as success.""")
     if args.output:

@@ -36,6 +36,12 @@ rule               holds when
                    sample of its first pass): the fit describes a minority of the readings, as when
                    two sensors' columns are interleaved; the screen applies the same 50 % rule
                    before the fit.
+``changed``        the readings, in the order they were recorded, do not follow one ellipsoid: a
+                   persistent change (sessions appended, a remount, a range change), a drift or
+                   two switching states was found (:mod:`spherecal.fit.changes`, eq. (3) there);
+                   the reason says what moved, by how much, where, and how to fit each part.
+``saturated``      more than 20 % of the readings are at a rail of an axis
+                   (:mod:`spherecal.fit.rails`): the sensor's range is too small for the field.
 =================  ==========================================================================
 
 A ``magnitude`` refusal whose readings fit another unit of the same kind exactly where a unit was
@@ -45,6 +51,10 @@ for m/s^2) is a wrong option, not poor data: :func:`unit_mismatch` names the uni
 
 Notes that are warnings, not refusals:
 
+* ``model error``: the residual exceeds the short-term noise of consecutive readings by more than
+  1 % of the field and more than that noise (:mod:`spherecal.fit.changes`, eq. (2)): the model does
+  not explain part of the readings; the predicted errors include it.
+* ``saturated`` below its limit and ``repeated`` rows: the readings set aside or counted once.
 * ``pre-normalised``: the raw magnitudes are constant to 0.05 % before any correction and the
   offset is within 1 % of the field: the readings have been calibrated or normalised already (a
   ROS ``/imu/mag`` topic, a driver's own calibration); refitting them changes nothing useful.
@@ -66,6 +76,9 @@ ACC_OFFSET_G = 0.5
 ACC_GAIN_RANGE = (0.8, 1.25)
 EARTH_FIELD_UT = (22.0, 67.0)  # WMM2025, everywhere on the Earth's surface
 PRENORMALISED_PERCENT = 0.05
+MAX_SATURATED = 0.2  # spherecal.fit.rails.MAX_SATURATED
+MODEL_ERROR_PERCENT = 1.0
+STEP_KINDS = ("offset", "gain", "offset and gain")
 
 
 def raw_radius(matrix, field) -> float:
@@ -97,8 +110,13 @@ def _nominal_gain(units, calibrated_units, nominal_gain):
 def outlier_share(q) -> float:
     """Share of the usable readings set aside (the screen's and the M-estimator's): exact in memory;
     for a streamed fit a lower bound (the M-estimator judged only its subsample)."""
-    usable = q.n_samples - q.n_dropped
+    usable = usable_readings(q)
     return q.n_outliers / usable if usable > 0 else 0.0
+
+
+def usable_readings(q) -> int:
+    """Readings that were measurements: not NaN, not a stuck logger's repeats, not at a rail."""
+    return q.n_samples - q.n_dropped - q.n_repeated - q.n_saturated
 
 
 def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=None, nominal_gain=None,
@@ -116,7 +134,7 @@ def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=
             "that barely turned) or the columns are not one sensor's; rotate the device slowly through many "
             "orientations while recording"
         )
-    usable = q.n_samples - q.n_dropped
+    usable = usable_readings(q)
     share = globals()["outlier_share"](q) if outlier_share is None else outlier_share
     if usable > 0 and share > MAX_OUTLIER_SHARE:
         out.append(
@@ -139,6 +157,15 @@ def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=
             f"{pn:.3g} % RMS {where}, limit {PREDICTED_PERCENT:g} %); the readings cover only "
             f"{q.coverage_percent:.0f} % of the directions: rotate the device through many more orientations"
             + (f" ({q.advice})" if q.advice else "")
+        )
+    if q.changes:
+        out.append(changed_reason(q))
+    if q.n_samples and q.n_saturated > MAX_SATURATED * max(q.n_samples - q.n_dropped, 1):
+        out.append(
+            f"saturated: {100 * q.n_saturated / max(q.n_samples - q.n_dropped, 1):.0f} % of the readings are at the limit "
+            f"of an axis ({rails_text(q.saturated)}; limit {100 * MAX_SATURATED:.0f} %): the sensor's range setting is too "
+            "small for this field, or the device sat in a strong field; choose a larger range (a magnetometer's +-8 "
+            "gauss, an accelerometer's +-4 g setting) and record again"
         )
     radius = raw_radius(matrix, field)
     if sensor == "magnetometer":
@@ -179,6 +206,34 @@ def refusals(*, quality, offset, matrix, field, sensor, units, calibrated_units=
     return out
 
 
+def rails_text(saturated) -> str:
+    """'X at 2047 (270 readings), Z at -4096 (12 readings)'."""
+    return ", ".join(f"{r['axis']} at {r['value']:.6g} ({r['count']} readings)" for r in saturated)
+
+
+def changed_reason(q) -> str:
+    """The ``changed`` refusal: what moved, by how much, where, and what to do."""
+    ch = q.changes
+    told = "; ".join(c.describe() for c in ch[:3]) + (f"; and {len(ch) - 3} more" if len(ch) > 3 else "")
+    kinds = {c.kind for c in ch}
+    todo = []
+    if kinds & set(STEP_KINDS):
+        parts = ", ".join(f"{a}:{b}" for a, b in q.segments[:4]) + (", ..." if len(q.segments) > 4 else "")
+        todo.append("fit each part on its own (spherecal fit --segments auto fits every stationary part; --range "
+                    f"START:END one of them: {parts})")
+        if any(c.kind != "offset" and np.isfinite(c.gain_percent) and abs(c.gain_percent) >= 5 for c in ch):
+            todo.append("a gain that jumps is a range or gain setting changed during the recording: keep one setting")
+    if "drift" in kinds:
+        todo.append("let the sensor warm up before recording, or record faster; a logged temperature or current "
+                    "explains a drift (--covariates temperature)")
+    if kinds & {"switching", "states"}:
+        todo.append("switch off what switches near the sensor (a motor, heater or relay) while recording, or give "
+                    "its current (--covariates current); two sessions mixed in one file are fitted from each "
+                    "session's own readings")
+    return (f"changed: the sensor's calibration changed during the recording, so one ellipsoid does not describe "
+            f"it: {told}. What to do: " + "; or ".join(todo))
+
+
 def unit_mismatch(*, matrix, field, sensor, units) -> str | None:
     """The physical unit in which readings stated in ``units`` would read a plausible field, when
     they do not in ``units`` (gauss stated as uT, g as m/s^2), or None."""
@@ -204,6 +259,24 @@ def notes(*, quality, offset, field) -> list[str]:
     """Warnings that do not refuse the calibration."""
     q = quality
     out = []
+    me, sn = q.model_error_percent, q.short_term_noise_percent
+    if np.isfinite(me) and np.isfinite(sn) and me > max(MODEL_ERROR_PERCENT, sn):
+        out.append(
+            f"the residual ({q.residual_rms_percent:.3g} %) is {q.residual_rms_percent / max(sn, 1e-12):.1f} x the noise of "
+            f"consecutive readings ({sn:.3g} %): {me:.3g} % of the field is not noise but something the calibration does "
+            "not describe (a field that varies along the path, motion, or a sensor that changed during the "
+            "recording); the predicted errors include it"
+        )
+    if q.n_saturated and q.n_saturated <= MAX_SATURATED * max(q.n_samples - q.n_dropped, 1):
+        out.append(
+            f"{q.n_saturated} readings at the limit of an axis ({rails_text(q.saturated)}) were set aside: the sensor "
+            "saturated; a larger range setting keeps them"
+        )
+    if q.n_repeated:
+        out.append(
+            f"{q.n_repeated} rows repeated the reading before them far beyond the sensor's own rate (a logger that "
+            "kept writing its last value while the sensor was not read): each such run counts as one reading"
+        )
     before = q.residual_before_percent
     if np.isfinite(before) and before < PRENORMALISED_PERCENT and np.linalg.norm(offset) < 0.01 * field:
         out.append(

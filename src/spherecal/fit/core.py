@@ -23,7 +23,10 @@ Pipeline (``method="robust"``, the default); each step's maths is in the docstri
 7. **Back to physical units** (:mod:`spherecal.fit.solution`).
 8. **Quality** (:mod:`spherecal.fit.uncertainty`, :mod:`spherecal.fit.quality`): residuals,
    outliers, coverage, MotionCal-style figures, cross-validation, parameter covariance and predicted
-   errors; then the **refusal rules** (:mod:`spherecal.fit.checks`).
+   errors.
+9. **Time** (:mod:`spherecal.fit.changes`): the calibration against the readings in their recorded
+   order: the short-term noise, the model error (added to the predicted errors) and the changes
+   of the calibration along the recording; then the **refusal rules** (:mod:`spherecal.fit.checks`).
 
 Other methods: ``"geometric"`` (the same without the robust loss), ``"algebraic"`` (ALS +
 Li-Griffiths, no refinement), ``"li-griffiths"`` (plain Li-Griffiths), ``"paper"`` (the published
@@ -44,7 +47,7 @@ from ..version import __version__
 from ..calibration import Calibration
 from ..errors import InputError, InsufficientDataError
 from ..units import factor, physical
-from . import algebraic, checks, geometric, uncertainty
+from . import algebraic, changes, checks, geometric, uncertainty
 from .coverage import axis_name
 from .geometric import TUKEY_C, matrix_of, params_of
 from .ladder import convert, staged_ladder, theta_from_ellipsoid
@@ -63,7 +66,8 @@ PLANAR_FALLBACK_THICKNESS = 3 * PLANAR_THICKNESS  # a thicker cloud is curved: n
 
 
 def fit(samples: ArrayLike, options: FitOptions | None = None, *, start: Calibration | None = None,
-        metadata: dict | None = None, **option_values: Any) -> Calibration:
+        metadata: dict | None = None, time: ArrayLike | None = None, time_check: bool = True,
+        **option_values: Any) -> Calibration:
     """Fit the calibration ``calibrated = matrix @ (raw - offset)`` to a cloud of raw readings.
 
     Parameters
@@ -76,6 +80,12 @@ def fit(samples: ArrayLike, options: FitOptions | None = None, *, start: Calibra
         An extra starting point (a previous calibration of the same sensor).
     metadata : dict, optional
         Entries merged into the calibration's metadata (where the readings came from, ...).
+    time : array_like, shape (n,), optional
+        The time stamp of each row in seconds, for the report of changes (the order of the rows is
+        what the changes are found along).
+    time_check : bool
+        Examine the readings in their order for changes of the calibration (step 9); False when the
+        caller examines them itself (the fit with covariates does, on its compensated readings).
     **option_values
         Any field of :class:`FitOptions` (``sensor="magnetometer"``, ``field=50``, ``model="full"``,
         ``checks=False`` ...), applied over ``options``.
@@ -108,8 +118,8 @@ def fit(samples: ArrayLike, options: FitOptions | None = None, *, start: Calibra
     opts = options_from(options, option_values)
     with single_blas_thread(), stage("fit"):
         with stage("prepare (validate, screen, moments)"):
-            prep = prepare(samples, robust=opts.method == "robust", seed=opts.seed)
-        return fit_prepared(prep, opts, start=start, metadata=metadata)
+            prep = prepare(samples, robust=opts.method == "robust", seed=opts.seed, time=time)
+        return fit_prepared(prep, opts, start=start, metadata=metadata, time_check=time_check)
 
 
 @dataclass(frozen=True)
@@ -123,8 +133,8 @@ class Context:
 
 
 def fit_prepared(prep: Prepared, options: FitOptions | None = None, *, start: Calibration | None = None,
-                 metadata: dict | None = None, **option_values) -> Calibration:
-    """Steps 3-8 of the pipeline on prepared readings (:func:`spherecal.fit.prepare.prepare`, or the
+                 metadata: dict | None = None, time_check: bool = True, **option_values) -> Calibration:
+    """Steps 3-9 of the pipeline on prepared readings (:func:`spherecal.fit.prepare.prepare`, or the
     streaming fit's), then the refusal rules."""
     opts = options_from(options, option_values)
     meta = {"spherecal_version": __version__,
@@ -139,7 +149,66 @@ def fit_prepared(prep: Prepared, options: FitOptions | None = None, *, start: Ca
     share = None
     if prep.sample is not None and ctx.robust:
         share = max(checks.outlier_share(cal.quality), sample_outlier_share(cal, prep.sample))
+    if time_check:
+        with stage("changes along the recording"):
+            cal = with_time_check(cal, examine_prepared(prep, cal, sol.inlier))
     return judge(cal, opts.nominal_gain, opts.checks, outlier_share=share)
+
+
+def check_in_time(cal: Calibration, readings: np.ndarray, options: FitOptions, *, time=None, rows=None,
+                  fitted=None) -> Calibration:
+    """Step 9 and the refusal rules for a calibration made outside :func:`fit_prepared` (the fits with
+    covariates and with a gyroscope, on their compensated readings)."""
+    tc = changes.examine(readings, cal.offset, cal.matrix, cal.field, rows=rows, time=time, fitted=fitted)
+    return judge(with_time_check(cal, tc), options.nominal_gain, options.checks)
+
+
+def examine_prepared(prep: Prepared, cal: Calibration, inlier: np.ndarray) -> changes.TimeCheck:
+    """Step 9 on prepared readings: every usable reading in its recorded order (those the screen set
+    aside too, as not fitted); a streamed fit's uniform sample in stream order."""
+    if prep.sample is not None and prep.sample_rows is not None:  # the M-estimator's inlier band on the sample
+        r = np.abs(np.linalg.norm(cal.apply(prep.sample), axis=1) / cal.field - 1.0)
+        fitted = r <= TUKEY_C * cal.quality.noise_percent / 100
+        return changes.examine(prep.sample, cal.offset, cal.matrix, cal.field, rows=prep.sample_rows, sparse=True,
+                               fitted=fitted)
+    if prep.basis.startswith("streamed"):  # a spread subsample: not consecutive readings
+        return changes.TimeCheck(False, float("nan"), float("nan"), 0.0, checked=False)
+    x, rows, fitted = prep.x, prep.idx, inlier
+    if prep.rejected_x is not None and len(prep.rejected_x):
+        rows = np.concatenate([prep.idx, prep.rejected])
+        order = np.argsort(rows, kind="stable")
+        x = np.concatenate([prep.x, prep.rejected_x])[order]
+        fitted = np.concatenate([inlier, np.zeros(len(prep.rejected), dtype=bool)])[order]
+        rows = rows[order]
+    t = prep.time[rows] if prep.time is not None else None
+    return changes.examine(x, cal.offset, cal.matrix, cal.field, rows=rows, time=t, fitted=fitted)
+
+
+def with_time_check(cal: Calibration, tc: changes.TimeCheck) -> Calibration:
+    """The calibration with step 9's figures: noise, model error (added to the predicted errors, eq. (2)
+    of :mod:`spherecal.fit.changes`), changes and stationary parts."""
+    q = cal.quality
+    me = tc.model_error if tc.ordered else float("nan")
+    kw = dict(short_term_noise_percent=100 * tc.noise, model_error_percent=100 * me,
+              readings_ordered=bool(tc.ordered) if tc.checked or not tc.ordered else None,
+              changes=tuple(tc.changes), segments=tuple(tc.segments))
+    if tc.ordered and me > 0:
+        kw.update(widened(q, me))
+    return cal.replace(quality=replace(q, **kw))
+
+
+def widened(q, me: float) -> dict:
+    """The predicted errors with a model error ``me`` (relative) added in quadrature: an offset-like
+    error of RMS ``me`` over the sphere, so its maximum is sqrt(3) ``me``, the direction error
+    sqrt(2) ``me`` (radians) and the heading error ``me``."""
+    def add(v, extra):
+        return float(np.sqrt(v**2 + extra**2)) if np.isfinite(v) else v
+    return dict(
+        predicted_norm_error_percent=add(q.predicted_norm_error_percent, 100 * me),
+        predicted_norm_error_max_percent=add(q.predicted_norm_error_max_percent, 100 * np.sqrt(3) * me),
+        predicted_direction_error_deg=add(q.predicted_direction_error_deg, np.degrees(np.sqrt(2) * me)),
+        predicted_heading_error_deg=add(q.predicted_heading_error_deg, np.degrees(me)),
+    )
 
 
 def sample_outlier_share(cal: Calibration, sample: np.ndarray) -> float:
@@ -171,6 +240,7 @@ def judge(cal: Calibration, nominal_gain: float | None, enforce: bool, outlier_s
                 f"state the unit {meant} (--units {meant}, --mag-units/--acc-units {meant} in fit-pair)")
         raise InsufficientDataError("samples: these readings cannot support a calibration: " + "; ".join(reasons))
     extra = [f"refusal rule overridden (checks off): {r}" for r in reasons] + checks.notes(**kw)
+    extra = [w for w in extra if w not in q.warnings]  # judged again (a covariate or gyro-aided fit's result)
     if not extra:
         return cal
     return cal.replace(quality=replace(q, warnings=tuple(extra) + tuple(q.warnings)))

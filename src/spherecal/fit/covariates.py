@@ -138,7 +138,8 @@ def check_covariates(C: np.ndarray, names: list[str]) -> np.ndarray:
 
 
 def fit_covariates(samples: ArrayLike, covariates: Mapping[str, ArrayLike], options: FitOptions | None = None, *,
-                   metadata: dict | None = None, **option_values: Any) -> Calibration:
+                   metadata: dict | None = None, time: ArrayLike | None = None, time_check: bool = True,
+                   **option_values: Any) -> Calibration:
     """Fit the ellipsoid with an offset that moves with covariates, eq. (1), selecting them by BIC.
 
     Parameters
@@ -152,6 +153,11 @@ def fit_covariates(samples: ArrayLike, covariates: Mapping[str, ArrayLike], opti
         As :func:`spherecal.fit`.
     metadata : dict, optional
         Entries merged into the calibration's metadata.
+    time : array_like, shape (n,), optional
+        Time stamps of the readings (seconds), for the report of changes.
+    time_check : bool
+        Examine the compensated readings in their order for changes of the calibration (step 9 of
+        :mod:`spherecal.fit.core`): a drift the covariates explain is not a change.
     **option_values
         Any field of :class:`FitOptions`.
 
@@ -178,10 +184,18 @@ def fit_covariates(samples: ArrayLike, covariates: Mapping[str, ArrayLike], opti
     """
     opts = options_from(options, option_values)
     with single_blas_thread():
-        return _fit_covariates(samples, covariates, opts, metadata)
+        cal, compensated, rows = _fit_covariates(samples, covariates, opts, metadata)
+    if not time_check:
+        return cal
+    from .core import check_in_time
+
+    t = None if time is None else np.asarray(time, dtype=float).ravel()[rows]
+    fitted = ~np.isin(rows, np.asarray(cal.quality.outliers, dtype=np.int64)) if cal.quality is not None else None
+    return check_in_time(cal, compensated, opts, time=t, rows=rows, fitted=fitted)
 
 
-def _fit_covariates(samples, covariates, opts: FitOptions, metadata) -> Calibration:
+def _fit_covariates(samples, covariates, opts: FitOptions, metadata):
+    """(calibration, the readings with the covariates' offsets taken out, their rows)."""
     from .core import fit
 
     x = np.asarray(samples, dtype=float)
@@ -199,7 +213,8 @@ def _fit_covariates(samples, covariates, opts: FitOptions, metadata) -> Calibrat
     C = np.column_stack(cols)
     ok = check_covariates(C, names) & np.all(np.isfinite(x), axis=1)
     meta = dict(metadata or {})
-    plain = fit(x, opts, metadata=meta)
+    plain = fit(x, opts, metadata=meta, time_check=False)
+    rows = np.flatnonzero(ok)
     xs, Cs = x[ok], C[ok]
     mean, sd = Cs.mean(axis=0), Cs.std(axis=0)
     Z = (Cs - mean) / sd
@@ -245,7 +260,7 @@ def _fit_covariates(samples, covariates, opts: FitOptions, metadata) -> Calibrat
              for n in dropped]
     info = {"bic": bics, "kept": [names[j] for j in used], "dropped": dropped}
     if not used:
-        return _plain(plain, notes, info, "no covariate explains a change of the offset")
+        return _plain(plain, notes, info, "no covariate explains a change of the offset"), xs, rows
     # held-out check: contiguous blocks, the plain and the selected model on eight of ten
     n = len(xn)
     blocks = np.minimum((np.arange(n) * HOLDOUT_BLOCKS) // n, HOLDOUT_BLOCKS - 1)
@@ -261,8 +276,10 @@ def _fit_covariates(samples, covariates, opts: FitOptions, metadata) -> Calibrat
         why = (f"the covariates {', '.join(info['kept'])} did not lower the residual on held-out readings "
                f"({held['covariates_rms_percent']:.3g} % against {held['plain_rms_percent']:.3g} % without): the plain "
                "fit is reported")
-        return _plain(plain, notes + [why], info, why)
-    return _assemble(plain, best_p, xn, Z, used, names, mean, sd, c, s, opts, notes, info, x, C, ok)
+        return _plain(plain, notes + [why], info, why), xs, rows
+    cal = _assemble(plain, best_p, xn, Z, used, names, mean, sd, c, s, opts, notes, info, x, C, ok)
+    moved = sum(np.outer(Cs[:, names.index(k)], v) for k, v in cal.offset_terms.items())
+    return cal, xs - moved, rows
 
 
 def _sigma(xn, b, S):

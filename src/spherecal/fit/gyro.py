@@ -800,9 +800,9 @@ def _fit_gyro(samples, gyro, time, opts: FitOptions, gyro_time, gyro_units, wind
     if covariates:
         from .covariates import fit_covariates  # here: it builds on this module's huber_lm
 
-        plain = fit_covariates(x, covariates, opts, metadata=meta)
+        plain = fit_covariates(x, covariates, opts, metadata=meta, time_check=False)
     else:
-        plain = fit(x, opts, metadata=meta)
+        plain = fit(x, opts, metadata=meta, time_check=False)  # step 9 runs on the result, below
     terms = plain.offset_terms or {}
     C = np.column_stack([np.asarray(covariates[k], dtype=float).ravel() for k in terms]) if terms else None
     if C is not None:
@@ -873,16 +873,16 @@ def _fit_gyro(samples, gyro, time, opts: FitOptions, gyro_time, gyro_units, wind
         g = solve(xn, t, tg, w, valid, b0, S0, fit_ellipsoid=False, start=start, **base)
         why = verdict or ("the readings lie in a plane: the offset along the turning axis cannot be found with or "
                           "without a gyroscope (held as the planar model says); the planar fit is reported")
-        return _with_gyro(plain, g, s, scale, notes + [why], {**gyro_meta, "chosen": "plain", "reason": why},
-                          method=plain.method)
+        return _in_time(_with_gyro(plain, g, s, scale, notes + [why], {**gyro_meta, "chosen": "plain", "reason": why},
+                                   method=plain.method), x, t, fin, opts, C)
     g = solve(xn, t, tg, w, valid, b0, S0, start=start, **base)
     if g.sig_g > KAPPA_MAX:
         why = (f"the gyroscope does not agree with the magnetometer: the readings turn unlike the integrated rates "
                f"(window residuals {np.sqrt(g.sig_g):.2g} times the two sensors' noise; 1 expected; another device's "
                "gyroscope, other columns, a scale-factor error, or time stamps out of step?): the plain fit is reported")
         gp = solve(xn, t, tg, w, valid, b0, S0, fit_ellipsoid=False, start=start, **base)
-        return _with_gyro(plain, gp, s, scale, notes + [why], {**gyro_meta, "chosen": "plain", "reason": why},
-                          method=plain.method)
+        return _in_time(_with_gyro(plain, gp, s, scale, notes + [why], {**gyro_meta, "chosen": "plain", "reason": why},
+                                   method=plain.method), x, t, fin, opts, C)
     held = []
     cb = g.cov[:3, :3] if g.cov is not None else None
     if cb is not None and np.all(np.isfinite(cb)):
@@ -897,7 +897,21 @@ def _fit_gyro(samples, gyro, time, opts: FitOptions, gyro_time, gyro_units, wind
                         f"(posterior std {np.sqrt(lam[-1]):.2f} radii with the gyroscope); under pure yaw the offset "
                         "along the yaw axis cannot be found with or without a gyroscope")
     return _assemble(plain, g, xn, valid, centre, s, scale, opts, notes, held, {**gyro_meta, "chosen": "gyro"},
-                     Z=Z, covariate_names=list(terms), C=C, fin=fin)
+                     Z=Z, covariate_names=list(terms), C=C, fin=fin, t=t)
+
+
+def _in_time(cal: Calibration, x: np.ndarray, t: np.ndarray, fin: np.ndarray, opts: FitOptions,
+             C: np.ndarray | None) -> Calibration:
+    """Step 9 of :mod:`spherecal.fit.core` and the refusal rules on the readings the calibration takes
+    as they are (the covariates' offsets taken out), in their order."""
+    from .core import check_in_time
+
+    rows = np.flatnonzero(fin)
+    xc = x[rows]
+    if C is not None and cal.offset_terms:
+        xc = xc - C[rows] @ np.column_stack([np.asarray(v) for v in cal.offset_terms.values()]).T
+    out = np.asarray(cal.quality.outliers, dtype=np.int64) if cal.quality is not None else np.zeros(0, dtype=np.int64)
+    return check_in_time(cal, xc, opts, time=t[rows], rows=rows, fitted=~np.isin(rows, out))
 
 
 def _check_ratio(ratio: float, units: str) -> None:
@@ -945,8 +959,8 @@ def _gyro_meta(g: GyroSolution, extra: dict) -> dict:
 
 
 def _assemble(plain, g: GyroSolution, xn, valid, centre, s, scale, opts, notes, held, gyro_meta, *, Z=None,
-              covariate_names=(), C=None, fin=None) -> Calibration:
-    from .core import judge
+              covariate_names=(), C=None, fin=None, t=None) -> Calibration:
+    from .core import changes, judge, with_time_check
     from .prepare import prepare
     from .solution import Frame, Solution, assemble
 
@@ -968,7 +982,10 @@ def _assemble(plain, g: GyroSolution, xn, valid, centre, s, scale, opts, notes, 
              for n in cm_info.get("dropped", [])] + ([cm_info["reason"]] if cm_info.get("reason") else []) + list(notes)
     cal = assemble(prep, sol, field=opts.field, method="gyro-aided", sensor=opts.sensor, units=opts.units,
                    calibrated_units=opts.calibrated_units, metadata=meta)
-    cal = cal.replace(**_gyro_fields(g, scale))
+    rows = np.flatnonzero(ok)  # step 9 on the compensated readings, which this offset takes
+    tc = changes.examine(xc[ok], cal.offset, cal.matrix, cal.field, rows=rows, fitted=inlier[ok],
+                         time=None if t is None else t[ok])
+    cal = with_time_check(cal, tc).replace(**_gyro_fields(g, scale))
     if covariate_names:
         cm, csd = C[ok].mean(axis=0), C[ok].std(axis=0)
         per = {n: s * g.K[:, j] / csd[j] for j, n in enumerate(covariate_names)}

@@ -5,6 +5,10 @@ Validation
     beyond :data:`MAX_ABS` (whose squares would overflow) are ignored and counted; fewer than
     :data:`MIN_SAMPLES` usable readings, text, complex numbers or objects are refused.
 
+Readings not measured (robust method only, :mod:`spherecal.fit.rails`)
+    Runs of a stuck logger count as the sensor's own repeat; readings at a rail of an axis
+    (clipping, a converter's overflow value) are set aside and counted.
+
 Screening (robust method only)
     The high-breakdown screen of :mod:`spherecal.fit.screen` sets far outliers aside (their row
     numbers are kept for the quality report) and gives a robust start.
@@ -26,7 +30,7 @@ import numpy as np
 from ..errors import InputError, InsufficientDataError
 from ..geometry import rownorm
 from ..profiling import stage
-from . import algebraic, geometric, screen as screen_mod
+from . import algebraic, geometric, rails as rails_mod, screen as screen_mod
 
 MIN_SAMPLES = 7
 
@@ -103,6 +107,14 @@ class Prepared:
     n_rejected: int | None = None  # readings set aside by the screen (default: len(rejected))
     sample: np.ndarray | None = None  # a uniform random sample of every usable reading (streamed fits: x is
     # spread over directions, not uniform); the refusal rules judge the share of outliers on it
+    sample_rows: np.ndarray | None = None  # its positions among the usable readings, in stream order
+    rejected_x: np.ndarray | None = None  # the readings the screen set aside (rows ``rejected``), in memory
+    time: np.ndarray | None = None  # time stamp of every row of the input (seconds), when known
+    n_repeated: int = 0  # rows of a stuck logger, counted once (spherecal.fit.rails)
+    repeats: dict | None = None
+    n_saturated: int = 0  # readings at a rail of an axis, set aside
+    rails: tuple = ()
+    rail_rows: np.ndarray | None = None  # their rows
 
     @property
     def rejected_count(self) -> int:
@@ -165,28 +177,63 @@ class Prepared:
         return C
 
 
-def prepare(samples, *, robust: bool = False, seed: int = 0) -> Prepared:
-    """Validate an (n, 3) array and normalise it (steps 1-2); with ``robust`` the high-breakdown
-    screen of :mod:`spherecal.fit.screen` first sets gross outliers aside."""
+def prepare(samples, *, robust: bool = False, seed: int = 0, time=None) -> Prepared:
+    """Validate an (n, 3) array and normalise it (steps 1-2); with ``robust`` the runs of a stuck logger
+    count once, the readings at a rail are set aside (:mod:`spherecal.fit.rails`) and the high-breakdown
+    screen of :mod:`spherecal.fit.screen` sets gross outliers aside. ``time``: the rows' time
+    stamps, kept for the report of :mod:`spherecal.fit.changes`."""
     x, n_dropped, idx = validate(samples)
     n_total = len(x) + n_dropped
+    t = check_time(time, n_total)
+    keep, repeats, at_rail, found = np.ones(len(x), dtype=bool), None, np.zeros(len(x), dtype=bool), ()
+    if robust:  # the robust method's defences; the others fit what they are given
+        keep, repeats = rails_mod.repeated_runs(x)
+        at_rail, found = rails_mod.rails(x[keep] if repeats else x)
+    n_repeated = repeats["rows"] if repeats else 0
+    rail_rows = None
+    if repeats or found:
+        kept = np.flatnonzero(keep)
+        sel = kept[~at_rail] if found else kept
+        rail_rows = idx[kept[at_rail]] if found else None
+        if len(sel) < MIN_SAMPLES:
+            raise InsufficientDataError(
+                f"samples: only {len(sel)} readings are neither repeats of a stuck logger nor at the limit of an axis "
+                f"({n_repeated} repeated, {int(np.count_nonzero(at_rail))} at a rail): the sensor was not read or "
+                "saturated; check the logger and the sensor's range setting, and record again")
+        x, idx = x[sel], idx[sel]
     rejected = np.zeros(0, dtype=np.int64)
+    rejected_x = None
     start = None
     if robust and len(x) >= screen_mod.MIN_READINGS:
         with stage("screen"):
             sc = screen_mod.screen(x, seed=seed)
         if sc.n_rejected:
-            rejected = idx[~sc.keep]
+            rejected, rejected_x = idx[~sc.keep], x[~sc.keep]
             x, idx = x[sc.keep], idx[sc.keep]
         if sc.centre is not None:
             start = (sc.centre, sc.matrix)
     c, s = normalisation(x)
     check_spread(s, c, len(x))
-    prep = Prepared(x, idx, n_total, n_dropped, c, s, np.zeros((10, 10)), rejected=rejected, start=start)
+    prep = Prepared(x, idx, n_total, n_dropped, c, s, np.zeros((10, 10)), rejected=rejected, start=start,
+                    rejected_x=rejected_x, time=t, n_repeated=n_repeated, repeats=repeats,
+                    n_saturated=int(np.count_nonzero(at_rail)), rails=found, rail_rows=rail_rows)
     S = np.zeros((10, 10))
     for X in prep.column_blocks():  # in bounded memory
         S += algebraic.moment_sum(X)
     return replace(prep, S=S / len(x))
+
+
+def check_time(time, n: int) -> np.ndarray | None:
+    """The rows' time stamps as floats (NaN where missing), or an error naming ``time``."""
+    if time is None:
+        return None
+    try:
+        t = np.asarray(time, dtype=float).ravel()
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"time: expected one time stamp in seconds per reading ({exc})") from None
+    if len(t) != n:
+        raise InputError(f"time: expected one time stamp per reading ({n}), found {len(t)}")
+    return t
 
 
 def normalisation(x: np.ndarray) -> tuple[np.ndarray, float]:

@@ -180,9 +180,11 @@ def build_warnings(q: dict, sensor: str | None, planar_note: str | None) -> list
 
 def summarise(*, raw, offset, M, F, inlier, project, sigma_rel, phys_cov, predictions, cv_rms,
               model_scores, held, n_dropped, n_fitted, basis, sensor, planar_note=None,
-              prior_held=(), n_total=None, field_given=False, tau=1.0, n_rejected=0, planar=False) -> Quality:
+              prior_held=(), n_total=None, field_given=False, tau=1.0, n_rejected=0, planar=False,
+              n_unmeasured=0) -> Quality:
     """Compute every figure for a calibration of the (finite) raw samples; ``n_rejected`` more
-    readings were set aside by the screen before the fit (they count as outliers)."""
+    readings were set aside by the screen before the fit (they count as outliers), ``n_unmeasured``
+    were not measurements (repeats of a stuck logger, readings at a rail: :mod:`spherecal.fit.rails`)."""
     st = _CloudStats(F)
     o = np.asarray(offset, dtype=float)[:, None]
     for i in range(0, len(raw), 65536):
@@ -235,7 +237,7 @@ def summarise(*, raw, offset, M, F, inlier, project, sigma_rel, phys_cov, predic
     # the share of outliers is of every usable reading: a streamed fit's raw readings are its subsample
     # (its warning said "61999 samples (99.0 %)" of 210000 readings: 61348 screened out of the stream
     # over 651 subsampled + 61348)
-    usable = int(n_total) - int(n_dropped) if n_total is not None else len(raw) + int(n_rejected)
+    usable = int(n_total) - int(n_dropped) - int(n_unmeasured) if n_total is not None else len(raw) + int(n_rejected)
     warn_in = dict(qd, n_fitted_total=max(usable, len(raw) + int(n_rejected)), prior_held=prior_held)
     if sensor == "accelerometer" and tau >= 10:
         warn_in["correlation_time"] = 1.0  # static poses are correlated by design

@@ -143,8 +143,11 @@ def assemble(prep: Prepared, sol: Solution, *, field, method, sensor, units, cal
         cv_rms=sol.cv * 100, model_scores=sol.scores, held=sol.held, n_dropped=prep.n_dropped,
         n_fitted=sol.n_fitted, basis=sol.basis, sensor=sensor, planar_note=sol.planar_note,
         prior_held=sol.prior_held, n_total=prep.n_total, field_given=field is not None, tau=sol.corr_time,
-        n_rejected=prep.rejected_count,
+        n_rejected=prep.rejected_count, n_unmeasured=prep.n_repeated + prep.n_saturated,
     )
+    q = replace(q, n_repeated=prep.n_repeated, n_saturated=prep.n_saturated,
+                saturated=tuple(r.to_dict() for r in prep.rails),
+                saturated_rows=tuple(int(i) for i in prep.rail_rows) if prep.rail_rows is not None else ())
     if len(q.outliers) or len(prep.rejected):
         rows = np.union1d(prep.idx[np.asarray(q.outliers, dtype=np.int64)], prep.rejected)
         q = replace(q, outliers=tuple(int(i) for i in rows))

@@ -298,5 +298,6 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
     prep = Prepared(rows, index, n_total, acc.n_dropped, c, s, Sn, basis=basis,
                     rejected=np.asarray(rejected, dtype=np.int64),
                     start=(sc.centre, sc.matrix) if sc is not None and sc.centre is not None else None,
-                    n_rejected=n_rejected, sample=sample.ordered() if robust and len(sample.rows) else None)
+                    n_rejected=n_rejected, sample=sample.ordered() if robust and len(sample.rows) else None,
+                    sample_rows=np.sort(sample.index) if robust and len(sample.rows) else None)
     return fit_prepared(prep, opts, start=start, metadata=metadata)
