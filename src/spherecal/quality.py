@@ -130,7 +130,8 @@ predicted_heading_error_deg, prediction_domain
         are not a trajectory in time order (``readings_ordered``; None: not examined).
     changes, segments
         The changes of the calibration found along the recording (:class:`Change`, empty on a
-        stationary recording) and its stationary parts as (first row, last row + 1).
+        stationary recording) and its stationary stretches as (first row, last row + 1, part): a
+        step change starts a new part, two switching states alternate between parts 0 and 1.
     n_repeated, n_saturated, saturated
         Rows that repeated the reading before them beyond the sensor's own rate (a stuck logger)
         and were counted once; readings at a rail of an axis (clipping, or a converter's overflow

@@ -114,7 +114,11 @@ def extended_fit(args: argparse.Namespace) -> Calibration | None:
             raise InputError(f"{asked}: a streamed fit (--stream, or a file above {io.STREAM_BYTES >> 20} MB) cannot "
                              "use the gyroscope or covariates; fit a shorter stretch of the log")
         return None
-    rec = load_recording(args, axes=args.axes)
+    from ..fleet.recording import part_of
+
+    whole = load_recording(args, axes=args.axes)
+    rec, rows = part_of(whole, args)
+    args.part_rows = rows  # the gyroscope and covariate columns take the same rows
     common.check_readings(rec.xyz, args.file)
     sensor = args.sensor or rec.sensor
     if sensor == "accelerometer":
@@ -123,7 +127,7 @@ def extended_fit(args: argparse.Namespace) -> Calibration | None:
                              "gyroscope columns (for its bias over still intervals) are given with --gyro-columns")
         return None
     units = args.units or rec.units
-    source = {"source": rec.source_info()}
+    source = {"source": whole.source_info() if rows is None else {**whole.source_info(), "range": args.range}}
     if gfile or gcols:
         cal = fit_with_gyro(args, rec, sensor, units, source)
     else:
@@ -181,6 +185,9 @@ def fit_with_gyro(args: argparse.Namespace, rec: Recording, sensor: str | None, 
         gsrc = {**grec.source_info(), "units": args.gyro_units}
     else:
         grec = load_recording(args, columns=args.gyro_columns)
+        rows = getattr(args, "part_rows", None)
+        if rows is not None and len(grec.xyz) > rows[-1]:
+            grec = grec.select(rows, "the gyroscope's rows of --range")
         if len(grec.xyz) != len(rec.xyz):
             raise InputError(f"--gyro-columns: {len(grec.xyz)} gyroscope rows against {len(rec.xyz)} magnetometer rows; "
                              "the columns must come from the same rows of the file")
@@ -228,7 +235,10 @@ def fit_with_covariates(args: argparse.Namespace, rec: Recording, sensor: str | 
 
     cov = covariate_columns(args, rec)
     decided = dict(sensor=sensor, field=args.field, units=units)
-    return fit_covariates(rec.xyz, cov, options.fit_options(args, **decided),
+    t = rec.seconds()
+    if t is None and args.fs:
+        t = np.arange(len(rec.xyz)) / args.fs
+    return fit_covariates(rec.xyz, cov, options.fit_options(args, **decided), time=t,
                           metadata={**source, "covariate_columns": list(cov)})
 
 
@@ -259,15 +269,19 @@ def covariate_columns(args: argparse.Namespace, rec: Recording) -> dict:
         raise InputError(f"--covariates: expected distinct column names such as current,temperature, found "
                          f"{args.covariates!r}")
     cov = {}
+    rows = getattr(args, "part_rows", None)
     for name in names:
         try:
             col = io.read(args.file, columns=f"{name},{name},{name}", format=getattr(args, "format", None),
                           progress=args.progress)
         except InputError as exc:
             raise InputError(f"--covariates: the column {name!r} could not be read from {args.file} ({exc})") from None
-        if len(col.xyz) != len(rec.xyz):
-            raise InputError(f"--covariates: {name!r} has {len(col.xyz)} rows against {len(rec.xyz)} readings")
-        cov[name] = col.xyz[:, 0]
+        values = col.xyz[:, 0]
+        if rows is not None and len(values) > rows[-1]:
+            values = values[rows]
+        if len(values) != len(rec.xyz):
+            raise InputError(f"--covariates: {name!r} has {len(values)} rows against {len(rec.xyz)} readings")
+        cov[name] = values
     return cov
 
 

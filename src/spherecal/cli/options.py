@@ -109,6 +109,9 @@ def add_fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--units", help=f"unit of the raw readings: {unit_names()}")
     p.add_argument("--stream", action="store_true",
                    help=f"stream the file (two passes, bounded memory); automatic above {io.STREAM_BYTES >> 20} MB")
+    p.add_argument("--range", metavar="START:END",
+                   help="fit a part of the recording: reading numbers (1500:3000, 1500:) or times in seconds "
+                        "(30s:60s), as a 'changed' refusal names them")
     add_sensor_options(p)
 
 

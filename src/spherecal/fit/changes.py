@@ -110,6 +110,7 @@ MAX_BLOCKS = 4096  # the scan works on at most this many blocks of consecutive r
 DWELL = 3.0  # a direction cell visited more than this many times as often as the median cell is a dwell
 MIX_LR, MIX_SEPARATION, MIX_SHARE, MIX_MOMENTS = 60.0, 3.0, 0.05, 4.0
 MIN_MIXTURE = 100  # readings, below which no mixture is fitted
+ASIDE_SHARE = 0.01  # readings set aside by the fit, above which a stationary-looking residual is examined
 
 
 @dataclass(frozen=True)
@@ -119,8 +120,9 @@ class TimeCheck:
     ``ordered``: the readings form a trajectory (their order is time); ``noise`` the short-term noise
     (2) and ``residual`` the residual RMS, relative to the field (``noise`` NaN when not ordered);
     ``model_error`` the part of the residual the noise does not explain; ``changes`` the changes
-    found (a tuple of :class:`Change`); ``segments`` the stationary parts as (first row, last row + 1)
-    of the input; ``checked`` False when the order of the readings allowed no test of time.
+    found (a tuple of :class:`Change`); ``segments`` the stationary stretches as (first row, last row + 1,
+    part) of the input, ``part`` numbering the calibrations (a step change starts a new part; two
+    switching states alternate between parts 0 and 1); ``checked`` False when the order of the readings allowed no test of time.
     """
 
     ordered: bool
@@ -444,11 +446,12 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
     noise = short_term_noise(e[fd]) if ordered else float("nan")
     model_error = float(np.sqrt(max(res**2 - (MISFIT_RATIO * noise) ** 2, 0.0))) if ordered else 0.0
     floor = noise if ordered else res  # the noise of one reading: short-term, or (sparse) the residual
-    e = e - smooth_part(u, e, fd)  # what a function of the direction explains is no change in time
     gate = max(MIN_SIZE, floor)
     changes: list = []
-    segments = ((int(rows[0]), int(rows[-1]) + 1),)
-    if ordered or sparse:
+    segments = ((int(rows[0]), int(rows[-1]) + 1, 0),)
+    aside = float(np.mean(~fitted[distinct]))
+    if (ordered and (model_error > 0 or aside >= ASIDE_SHARE)) or sparse:
+        e = e - smooth_part(u, e, fd)  # what a function of the direction explains is no change in time
         keep = distinct & (fitted | (np.abs(e) < 0.5))
         idx = np.flatnonzero(keep)
         lim = max(10 * res, 0.05)
@@ -480,19 +483,24 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
                 changes.append(_step_change(Z, ek, w, cuts[j], p, cuts[j + 2], v, W, idx, rows, time,
                                             matrix, field, lrv))
             segments = tuple((int(rows[idx[a]]) if a else int(rows[0]),
-                              int(rows[idx[b]]) if b < len(idx) else int(rows[-1]) + 1)
-                             for a, b in zip(cuts[:-1], cuts[1:]))
+                              int(rows[idx[b]]) if b < len(idx) else int(rows[-1]) + 1, k)
+                             for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])))
     if not changes and len(e[fd]) >= MIN_MIXTURE:
         sel = np.flatnonzero(fd)
         ws = dwell_weights(u[sel])
         try_mix = model_error >= 0.5 * noise if ordered else _moments_suspect(e[sel], ws)
         if try_mix:
+            if not (ordered or sparse):
+                e = e - smooth_part(u, e, fd)
             Zs = design(u[sel])
             LR, sep, within, pi, r, t1, t2 = two_states(Zs, e[sel], ws)
             if (LR >= MIX_LR and sep >= MIX_SEPARATION * within and sep >= gate
                     and MIX_SHARE <= pi <= 1 - MIX_SHARE):
-                changes.append(_states_change(r, t1, t2, sep, LR, sel, rows, time, matrix, field,
-                                              ordered or sparse))
+                change, runs = _states_change(r, t1, t2, sep, LR, within, Zs, sel, rows, time, matrix, field,
+                                              ordered or sparse)
+                changes.append(change)
+                if runs:
+                    segments = runs
     return TimeCheck(ordered, noise, res, model_error, tuple(changes), segments, checked=ordered or sparse)
 
 
@@ -544,25 +552,43 @@ def _drift_change(slope, Sd, v, W, idx, rows, time, matrix, field, lrv) -> Chang
     return Change("drift", i, ti, 100 * v, off, gain, axis, end_index=j, end_time=tj, statistic=W)
 
 
-def _states_change(r, t1, t2, sep, LR, sel, rows, time, matrix, field, ordered) -> Change:
+def _states_change(r, t1, t2, sep, LR, within, Z, sel, rows, time, matrix, field, ordered):
+    """The Change of two states and, in a trajectory, its runs (first row, last row + 1, state) with
+    state 0 the larger; readings between two runs go to the nearer."""
     state = r > 0.5
-    d = t2 - t1 if np.mean(state) >= 0.5 else t1 - t2  # from the larger state to the smaller
+    big = bool(np.mean(state) >= 0.5)  # state True is the larger
+    d = t2 - t1 if big else t1 - t2  # from the larger state to the smaller
     off, gain, axis = _offset_gain(d, np.zeros((4, 4)), matrix, field)
+    plain = Change("states", None, None, 100 * sep, off, gain, axis, statistic=LR)
     if not ordered:
-        return Change("states", None, None, 100 * sep, off, gain, axis, statistic=LR)
-    # switches of the state sequence, ignoring runs shorter than 3 readings (single misassignments)
-    runs = np.flatnonzero(np.diff(state.astype(np.int8))) + 1
-    edges = np.concatenate([[0], runs, [len(state)]])
-    long_runs = [(lo, hi) for lo, hi in zip(edges[:-1], edges[1:]) if hi - lo >= 3]
-    merged = []
-    for lo, hi in long_runs:
-        if merged and state[merged[-1][0]] == state[lo]:
-            merged[-1] = (merged[-1][0], hi)
+        return plain, ()
+    # switches, counted on the readings whose two states are told apart (3 within-state noise
+    # levels between them) and confidently assigned; a run must hold 2 of them
+    clear = (np.abs(Z @ (t1 - t2)) >= MIX_SEPARATION * within) & ((r < 0.05) | (r > 0.95))
+    k = np.flatnonzero(clear)
+    if len(k) < 2:
+        return plain, ()
+    sk = state[k]
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(sk.astype(np.int8))) + 1])
+    lengths = np.diff(np.append(starts, len(sk)))
+    merged: list = []  # (first clear index, last clear index, state)
+    for a, m in zip(starts, lengths):
+        if m < 2:
+            continue
+        st = bool(sk[a])
+        if merged and merged[-1][2] == st:
+            merged[-1] = (merged[-1][0], int(a + m - 1), st)
         else:
-            merged.append((lo, hi))
-    count = max(len(merged) - 1, 1)
-    first = merged[1][0] if len(merged) > 1 else 0
-    i, ti = _at(sel[first], rows, time)
-    j, tj = _at(sel[merged[-1][0]] if len(merged) > 1 else sel[-1], rows, time)
-    return Change("switching", i, ti, 100 * sep, off, gain, axis, end_index=j, end_time=tj, count=count,
-                  statistic=LR)
+            merged.append((int(a), int(a + m - 1), st))
+    if len(merged) < 2:
+        return plain, ()
+    i, ti = _at(sel[k[merged[1][0]]], rows, time)
+    j, tj = _at(sel[k[merged[-1][0]]], rows, time)
+    change = Change("switching", i, ti, 100 * sep, off, gain, axis, end_index=j, end_time=tj, count=len(merged) - 1,
+                    statistic=LR)
+    bounds = [int(rows[0])]
+    for (_, last, _), (first, _, _) in zip(merged[:-1], merged[1:]):
+        bounds.append(int(rows[sel[(k[last] + k[first] + 1) // 2]]))
+    bounds.append(int(rows[-1]) + 1)
+    runs = tuple((bounds[q], bounds[q + 1], 0 if merged[q][2] == big else 1) for q in range(len(merged)))
+    return change, runs

@@ -218,7 +218,7 @@ def changed_reason(q) -> str:
     kinds = {c.kind for c in ch}
     todo = []
     if kinds & set(STEP_KINDS):
-        parts = ", ".join(f"{a}:{b}" for a, b in q.segments[:4]) + (", ..." if len(q.segments) > 4 else "")
+        parts = ", ".join(f"{a}:{b}" for a, b, *_ in q.segments[:4]) + (", ..." if len(q.segments) > 4 else "")
         todo.append("fit each part on its own (spherecal fit --segments auto fits every stationary part; --range "
                     f"START:END one of them: {parts})")
         if any(c.kind != "offset" and np.isfinite(c.gain_percent) and abs(c.gain_percent) >= 5 for c in ch):
@@ -226,10 +226,12 @@ def changed_reason(q) -> str:
     if "drift" in kinds:
         todo.append("let the sensor warm up before recording, or record faster; a logged temperature or current "
                     "explains a drift (--covariates temperature)")
-    if kinds & {"switching", "states"}:
+    if "switching" in kinds:
         todo.append("switch off what switches near the sensor (a motor, heater or relay) while recording, or give "
-                    "its current (--covariates current); two sessions mixed in one file are fitted from each "
-                    "session's own readings")
+                    "its current (--covariates current); --segments auto fits each state on its own readings")
+    if "states" in kinds:
+        todo.append("the readings are in no time order, so the two states cannot be told apart in time: fit each "
+                    "session's readings on their own (or keep the recording in the order it was made)")
     return (f"changed: the sensor's calibration changed during the recording, so one ellipsoid does not describe "
             f"it: {told}. What to do: " + "; or ".join(todo))
 

@@ -66,8 +66,8 @@ PLANAR_FALLBACK_THICKNESS = 3 * PLANAR_THICKNESS  # a thicker cloud is curved: n
 
 
 def fit(samples: ArrayLike, options: FitOptions | None = None, *, start: Calibration | None = None,
-        metadata: dict | None = None, time: ArrayLike | None = None, time_check: bool = True,
-        **option_values: Any) -> Calibration:
+        metadata: dict | None = None, time: ArrayLike | None = None, rows: ArrayLike | None = None,
+        time_check: bool = True, **option_values: Any) -> Calibration:
     """Fit the calibration ``calibrated = matrix @ (raw - offset)`` to a cloud of raw readings.
 
     Parameters
@@ -83,6 +83,9 @@ def fit(samples: ArrayLike, options: FitOptions | None = None, *, start: Calibra
     time : array_like, shape (n,), optional
         The time stamp of each row in seconds, for the report of changes (the order of the rows is
         what the changes are found along).
+    rows : array_like of int, shape (n,), optional
+        The row number of each reading in the recording (a part of it, say), which every report of
+        rows gives (outliers, readings at a rail, changes); default 0..n-1.
     time_check : bool
         Examine the readings in their order for changes of the calibration (step 9); False when the
         caller examines them itself (the fit with covariates does, on its compensated readings).
@@ -118,7 +121,7 @@ def fit(samples: ArrayLike, options: FitOptions | None = None, *, start: Calibra
     opts = options_from(options, option_values)
     with single_blas_thread(), stage("fit"):
         with stage("prepare (validate, screen, moments)"):
-            prep = prepare(samples, robust=opts.method == "robust", seed=opts.seed, time=time)
+            prep = prepare(samples, robust=opts.method == "robust", seed=opts.seed, time=time, rows=rows)
         return fit_prepared(prep, opts, start=start, metadata=metadata, time_check=time_check)
 
 
@@ -173,14 +176,14 @@ def examine_prepared(prep: Prepared, cal: Calibration, inlier: np.ndarray) -> ch
                                fitted=fitted)
     if prep.basis.startswith("streamed"):  # a spread subsample: not consecutive readings
         return changes.TimeCheck(False, float("nan"), float("nan"), 0.0, checked=False)
-    x, rows, fitted = prep.x, prep.idx, inlier
+    x, rows, fitted, t = prep.x, prep.idx, inlier, prep.time
     if prep.rejected_x is not None and len(prep.rejected_x):
         rows = np.concatenate([prep.idx, prep.rejected])
         order = np.argsort(rows, kind="stable")
         x = np.concatenate([prep.x, prep.rejected_x])[order]
         fitted = np.concatenate([inlier, np.zeros(len(prep.rejected), dtype=bool)])[order]
+        t = np.concatenate([prep.time, prep.rejected_time])[order] if prep.time is not None else None
         rows = rows[order]
-    t = prep.time[rows] if prep.time is not None else None
     return changes.examine(x, cal.offset, cal.matrix, cal.field, rows=rows, time=t, fitted=fitted)
 
 

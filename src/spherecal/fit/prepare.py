@@ -109,7 +109,8 @@ class Prepared:
     # spread over directions, not uniform); the refusal rules judge the share of outliers on it
     sample_rows: np.ndarray | None = None  # its positions among the usable readings, in stream order
     rejected_x: np.ndarray | None = None  # the readings the screen set aside (rows ``rejected``), in memory
-    time: np.ndarray | None = None  # time stamp of every row of the input (seconds), when known
+    time: np.ndarray | None = None  # time stamp (seconds) of each reading of ``x``, when known
+    rejected_time: np.ndarray | None = None  # ... and of each of ``rejected_x``
     n_repeated: int = 0  # rows of a stuck logger, counted once (spherecal.fit.rails)
     repeats: dict | None = None
     n_saturated: int = 0  # readings at a rail of an axis, set aside
@@ -177,14 +178,16 @@ class Prepared:
         return C
 
 
-def prepare(samples, *, robust: bool = False, seed: int = 0, time=None) -> Prepared:
+def prepare(samples, *, robust: bool = False, seed: int = 0, time=None, rows=None) -> Prepared:
     """Validate an (n, 3) array and normalise it (steps 1-2); with ``robust`` the runs of a stuck logger
     count once, the readings at a rail are set aside (:mod:`spherecal.fit.rails`) and the high-breakdown
     screen of :mod:`spherecal.fit.screen` sets gross outliers aside. ``time``: the rows' time
-    stamps, kept for the report of :mod:`spherecal.fit.changes`."""
-    x, n_dropped, idx = validate(samples)
+    stamps, kept for the report of :mod:`spherecal.fit.changes`; ``rows``: the row number of each
+    reading in the recording (default 0..n-1), which every report of rows gives."""
+    x, n_dropped, idx = validate(samples)  # idx: positions in samples until the end
     n_total = len(x) + n_dropped
     t = check_time(time, n_total)
+    rowmap = check_rows(rows, n_total)
     keep, repeats, at_rail, found = np.ones(len(x), dtype=bool), None, np.zeros(len(x), dtype=bool), ()
     if robust:  # the robust method's defences; the others fit what they are given
         keep, repeats = rails_mod.repeated_runs(x)
@@ -214,8 +217,13 @@ def prepare(samples, *, robust: bool = False, seed: int = 0, time=None) -> Prepa
             start = (sc.centre, sc.matrix)
     c, s = normalisation(x)
     check_spread(s, c, len(x))
+    t_x = t[idx] if t is not None else None
+    t_rej = t[rejected] if t is not None and len(rejected) else None
+    if rowmap is not None:  # positions to the recording's row numbers
+        idx, rejected = rowmap[idx], rowmap[rejected]
+        rail_rows = rowmap[rail_rows] if rail_rows is not None else None
     prep = Prepared(x, idx, n_total, n_dropped, c, s, np.zeros((10, 10)), rejected=rejected, start=start,
-                    rejected_x=rejected_x, time=t, n_repeated=n_repeated, repeats=repeats,
+                    rejected_x=rejected_x, time=t_x, rejected_time=t_rej, n_repeated=n_repeated, repeats=repeats,
                     n_saturated=int(np.count_nonzero(at_rail)), rails=found, rail_rows=rail_rows)
     S = np.zeros((10, 10))
     for X in prep.column_blocks():  # in bounded memory
@@ -234,6 +242,16 @@ def check_time(time, n: int) -> np.ndarray | None:
     if len(t) != n:
         raise InputError(f"time: expected one time stamp per reading ({n}), found {len(t)}")
     return t
+
+
+def check_rows(rows, n: int) -> np.ndarray | None:
+    """The readings' row numbers as integers, or an error naming ``rows``."""
+    if rows is None:
+        return None
+    r = np.asarray(rows)
+    if r.ndim != 1 or len(r) != n or r.dtype.kind not in "iu":
+        raise InputError(f"rows: expected one integer row number per reading ({n}), found {r.dtype} of shape {r.shape}")
+    return r.astype(np.int64)
 
 
 def normalisation(x: np.ndarray) -> tuple[np.ndarray, float]:

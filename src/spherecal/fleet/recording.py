@@ -20,7 +20,9 @@ The settings are any object with the attributes of :data:`DEFAULTS` (the parsed 
 (``columns``, ``sensor``, ``format``, ``topic``, ``instance``, ``params``, ``axes``) and the fit
 options (``field``, ``model``, ``method``, ``prior``, ``checks``, ``units``, ``stream``,
 ``location``, ``date``, ``gravity``, ``lsb_per_g``, ``static``, ``fs``, ``init_time``,
-``gyro_columns``) of the command line, with its defaults.
+``gyro_columns``, ``range``) of the command line, with its defaults. ``range`` (``START:END``,
+:mod:`spherecal.io.ranges`) fits a part of the recording; every row number reported (outliers,
+changes) is the recording's own. Each fit gets the readings' time stamps, for the report of changes.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ DEFAULTS: dict = {"columns": None, "sensor": None, "format": None, "topic": None
                   "axes": None, "field": None, "model": _FIT.model, "method": _FIT.method, "prior": _FIT.prior,
                   "checks": True, "units": None, "stream": False, "location": None, "date": None,
                   "gravity": "standard", "lsb_per_g": None, "static": "auto", "fs": None, "init_time": None,
-                  "gyro_columns": None}
+                  "gyro_columns": None, "range": None}
 STATIC = {"auto": "auto", "yes": True, "no": False}  # `static`: the value the accelerometer workflow takes
 # what a sensor workflow sets itself: never passed to it as a keyword
 WORKFLOW_DECIDES = ("sensor", "field", "units", "calibrated_units", "gain_prior", "nominal_gain")
@@ -190,6 +192,9 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
         axes_mod.parse(s.axes)
     fmt = s.format or io.detect_format(path)
     big = s.stream or (io.text.file_size(path) > io.STREAM_BYTES and fmt in ("text", "parquet"))
+    if big and getattr(s, "range", None):
+        raise InputError("--range: a streamed fit (--stream, or a file above "
+                         f"{io.STREAM_BYTES >> 20} MB) reads every reading; cut the part out of the file first")
     if big:
         from concurrent.futures import ThreadPoolExecutor
 
@@ -215,8 +220,35 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
     return fit_readings(rec, s, source=rec.source_info(), gyro=gyro_reader)
 
 
-def fit_readings(rec: Recording, s: Any, *, source: dict, gyro: Callable[[], np.ndarray | None] | None = None
-                  ) -> Calibration:
+def part_of(rec: Recording, s: Any) -> tuple[Recording, np.ndarray | None]:
+    """The readings of the range ``s.range`` (all of them without one) and their row numbers.
+
+    Parameters
+    ----------
+    rec : spherecal.io.Recording
+    s : object
+        Settings (``range``: ``START:END`` or None).
+
+    Returns
+    -------
+    tuple
+        (the recording's part, the row numbers of its readings, or None for the whole).
+
+    Raises
+    ------
+    InputError
+        A malformed range, or one that holds no reading.
+    """
+    spec = getattr(s, "range", None)
+    if not spec:
+        return rec, None
+    from ..io.ranges import select_range
+
+    return select_range(rec, spec)
+
+
+def fit_readings(rec: Recording, s: Any, *, source: dict, gyro: Callable[[], np.ndarray | None] | None = None,
+                 rows: np.ndarray | None = None) -> Calibration:
     """Fit readings already read (a file's, or one device's rows of a dataset) with the settings ``s``.
 
     Parameters
@@ -229,6 +261,9 @@ def fit_readings(rec: Recording, s: Any, *, source: dict, gyro: Callable[[], np.
         Where the readings came from (the calibration's ``metadata["source"]``).
     gyro : callable, optional
         Returns the gyroscope readings of an accelerometer recording, or None.
+    rows : numpy.ndarray, optional
+        The row numbers of ``rec``'s readings in the file, when ``rec`` is a part of it already (the
+        parts of ``spherecal fit --segments``); ``s.range`` is then not applied again.
 
     Returns
     -------
@@ -248,22 +283,32 @@ def fit_readings(rec: Recording, s: Any, *, source: dict, gyro: Callable[[], np.
     from ..units import canonical
 
     canonical(s.units)
+    whole = rec
+    if rows is None:
+        rec, rows = part_of(rec, s)
     check_readings(rec.xyz, rec.path)
     sensor = s.sensor or rec.sensor
     units = s.units or rec.units
-    meta = {"source": source}
+    meta = {"source": source if rows is None else {**source, "range": s.range, "rows": int(len(rows))}}
+    t = rec.seconds()
+    if t is None and s.fs:
+        t = (np.arange(len(whole.xyz)) if rows is None else rows) / float(s.fs)
+    when = dict(time=t, rows=rows)
     if sensor == "accelerometer":
+        g = gyro() if gyro is not None else None
+        if g is not None and rows is not None and len(g) == len(whole.xyz):
+            g = g[rows]
         cal = fit_accelerometer(rec.xyz, units=units, lsb_per_g=s.lsb_per_g, gravity=s.gravity,
                                 location=s.location, static=STATIC[s.static],
-                                fs=s.fs or rec.sample_rate(), gyro=gyro() if gyro is not None else None,
+                                fs=s.fs or rec.sample_rate(), gyro=g,
                                 init_time=s.init_time if s.init_time is not None else rec.init_time(),
-                                metadata=meta, **workflow_keywords(fit_options(s)))
+                                metadata=meta, **when, **workflow_keywords(fit_options(s)))
     elif sensor == "magnetometer":
         cal = fit_magnetometer(rec.xyz, units=units, location=s.location, date=s.date, field=s.field,
-                               metadata=meta, **workflow_keywords(fit_options(s)))
+                               metadata=meta, **when, **workflow_keywords(fit_options(s)))
     else:
         sensor, decided, extra = _decide(s, sensor, units)
-        cal = fit(rec.xyz, fit_options(s, **decided), metadata={**meta, **extra})
+        cal = fit(rec.xyz, fit_options(s, **decided), metadata={**meta, **extra}, **when)
     return axes_mod.fold(cal, s.axes)
 
 

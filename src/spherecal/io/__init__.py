@@ -22,7 +22,7 @@ with the parameters the log holds, or a refusal (exit 2) when it cannot be.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -97,13 +97,21 @@ class Recording:
             t = np.asarray(self.time, dtype=float)
             t = t[np.isfinite(t)]
             if len(t) > 10 and t[-1] > t[0]:
-                step = float((t[-1] - t[0]) / (len(t) - 1))
-                name = (self.metadata.get("_time_column") or "").lower()
-                if "ms" in name or "milli" in name:
-                    step /= 1000.0
-                elif "us" in name or "micro" in name:
-                    step /= 1e6
+                step = float((t[-1] - t[0]) / (len(t) - 1)) * self._time_unit()
                 return 1.0 / step if step > 0 else None
+        return self._stated_rate()
+
+    def _time_unit(self) -> float:
+        """Seconds per unit of the time column (ms or us by its name)."""
+        name = (self.metadata.get("_time_column") or "").lower()
+        if "ms" in name or "milli" in name:
+            return 1e-3
+        if "us" in name or "micro" in name:
+            return 1e-6
+        return 1.0
+
+    def _stated_rate(self) -> float | None:
+        """The rate the logger's metadata states (``Fs,50`` and the like), or None."""
         for k in ("Fs", "fs", "sample_rate", "sampling_rate", "rate", "Hz", "frequency"):
             if k in self.metadata:
                 try:
@@ -111,6 +119,39 @@ class Recording:
                 except (TypeError, ValueError):
                     pass
         return None
+
+    def seconds(self) -> np.ndarray | None:
+        """The readings' time stamps in seconds.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            The time column (ms or us by its name converted), or the reading number over the
+            logger's stated rate; None when neither is known.
+        """
+        if self.time is not None:
+            return np.asarray(self.time, dtype=float) * self._time_unit()
+        fs = self._stated_rate()
+        return np.arange(len(self.xyz)) / fs if fs else None
+
+    def select(self, rows: np.ndarray, note: str) -> "Recording":
+        """The readings of ``rows`` only (a part of the recording), with ``note`` among the notes.
+
+        Parameters
+        ----------
+        rows : numpy.ndarray
+            Row numbers (or a boolean mask) of the readings to keep.
+        note : str
+            What was selected, for the user.
+
+        Returns
+        -------
+        Recording
+        """
+        t = self.seconds()
+        meta = dict(self.metadata, _time_column="t_s") if t is not None else dict(self.metadata)
+        return replace(self, xyz=self.xyz[rows], time=None if t is None else t[rows], metadata=meta,
+                       notes=[*self.notes, note])
 
     def init_time(self) -> float | None:
         """Length of the initial still period.

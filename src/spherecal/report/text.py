@@ -17,6 +17,25 @@ def _vec(v, digits=6):
     return "[" + ", ".join(f"{x:.{digits}g}" for x in v) + "]"
 
 
+def time_lines(q) -> list[str]:
+    """The noise, model error and changes along the recording (:mod:`spherecal.fit.changes`)."""
+    sn, me = q.short_term_noise_percent, q.model_error_percent
+    if q.readings_ordered is None and not q.changes:
+        return []
+    if sn is not None and np.isfinite(sn):
+        noise = f"  noise       {number(sn, 3)} % of the field from consecutive readings"
+        if me is not None and np.isfinite(me) and me > 0:
+            noise += f"; model error {number(me, 3)} % (what the noise does not explain; in the predicted errors)"
+        out = [noise]
+    else:
+        out = ["  noise       not measured: the readings are not a trajectory in time order"]
+    if q.changes:
+        out += [f"  changed     {c.describe()}" for c in q.changes]
+    elif q.readings_ordered:
+        out.append("  changes     none found along the recording")
+    return out
+
+
 def summary(cal: Calibration, source: str | None = None) -> str:
     """A multi-line summary: result, quality figures with thresholds, warnings."""
     q = cal.quality
@@ -81,6 +100,7 @@ def summary(cal: Calibration, source: str | None = None) -> str:
     lines.append(f"  residual    {number(q.residual_before_percent, 3)} % before -> "
                  f"{number(q.residual_rms_percent, 3)} % after (RMS of |calibrated| - field), "
                  f"{number(q.residual_rms_cv_percent, 3)} % cross-validated")
+    lines += time_lines(q)
     lines.append(f"  coverage    {q.coverage_percent:.0f} % of 100 equal-area cells")
     planar = getattr(q, "prediction_domain", "sphere") == "plane"
     where = "in the plane of the readings" if planar else "over the whole sphere"

@@ -115,7 +115,8 @@ def fit_accelerometer(samples: np.ndarray, *, units: str | None = None, lsb_per_
     metadata : dict, optional
         Extra entries recorded in the calibration's metadata.
     **kw
-        Further options of :func:`spherecal.fit.fit` (``prior``, ``seed``, ...).
+        Further options of :func:`spherecal.fit.fit` (``prior``, ``seed``, ``time``, ``rows``...); of a
+        pose session, the still readings are examined for changes along the recording.
 
     Returns
     -------
@@ -186,8 +187,23 @@ def fit_accelerometer(samples: np.ndarray, *, units: str | None = None, lsb_per_
             use = still.means
             basis = f"means of {len(still.poses)} static poses ({still.distinct} distinct) from {len(x)} readings"
     meta.update(metadata or {})
-    cal = fit(use, sensor="accelerometer", field=field, model=model, method=method, units="counts" if u == "counts" else u,
-              calibrated_units=cal_units, gain_prior=gain, nominal_gain=nominal, metadata=meta, **kw)
+    time, rows = kw.pop("time", None), kw.pop("rows", None)
+    if basis is None:
+        cal = fit(use, sensor="accelerometer", field=field, model=model, method=method,
+                  units="counts" if u == "counts" else u, calibrated_units=cal_units, gain_prior=gain,
+                  nominal_gain=nominal, metadata=meta, time=time, rows=rows, **kw)
+    else:  # the pose means are fitted; the changes are looked for in the still readings, in their order
+        from ..fit.core import check_in_time
+        from ..fit.options import FitOptions
+
+        cal = fit(use, sensor="accelerometer", field=field, model=model, method=method,
+                  units="counts" if u == "counts" else u, calibrated_units=cal_units, gain_prior=gain,
+                  nominal_gain=nominal, metadata=meta, time_check=False, **kw)
+        held = np.flatnonzero(still.mask(len(x)) & np.all(np.isfinite(x), axis=1))
+        r = np.arange(len(x)) if rows is None else np.asarray(rows)
+        t = None if time is None else np.asarray(time, dtype=float)
+        cal = check_in_time(cal, x[held], FitOptions(checks=kw.get("checks", True), nominal_gain=nominal),
+                            time=None if t is None else t[held], rows=r[held])
     if basis is not None and cal.quality is not None:
         from dataclasses import replace
 
