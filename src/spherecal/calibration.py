@@ -26,6 +26,17 @@ it the readings are of another unit, sensor, range setting or unit of measure, a
 apply`` / ``heading`` refuse with exit 3 (``--force`` writes anyway). An RMS spread of
 ``|calibrated|`` about its median above ``MATCH_SPREAD`` (25 %) is warned about: a calibration of
 another unit of the same model, or strong motion or disturbance in the readings.
+
+Within the ratio, the readings must still be the ones the calibration describes: the offset and
+gain they need on top of it, fitted by least squares to :math:`r_i/\tilde r - 1 \approx -u_i\cdot a + \gamma`
+(:math:`r_i = \lVert y_i\rVert/F`, :math:`\tilde r` their median, :math:`u_i` the calibrated
+directions: eq. (1) of :mod:`spherecal.fit.changes`), give the offset's move :math:`a` in field units.
+When :math:`\lVert a\rVert` exceeds both ``MATCH_OFFSET`` (5 %) and 4 standard errors, and 3 times
+the calibration's own predicted error, the hard iron has moved since the calibration (a remount,
+parts changed near the sensor) or the calibration is another unit's: a problem (exit 3); above 1 %
+it is a warning. A uniform
+gain (another site's field intensity) is not. Readings scattering about the calibration far more
+than the fit's own residual (``MATCH_SCATTER`` = 3 times, and 5 % of the field) are warned about.
 """
 
 from __future__ import annotations
@@ -52,6 +63,8 @@ SENSORS = (None, "magnetometer", "accelerometer")
 MATCH_RATIO = {"magnetometer": (1 / 3, 3.0), "accelerometer": (0.75, 4 / 3), None: (1 / 3, 3.0)}
 MATCH_SPREAD = 0.25
 MATCH_READINGS = 20000
+MATCH_OFFSET, MATCH_OFFSET_SE, MATCH_OFFSET_WARN = 0.05, 4.0, 0.01
+MATCH_SCATTER, MATCH_SCATTER_FLOOR = 3.0, 0.05
 
 
 class CalibrationMismatch(SpherecalError):
@@ -355,7 +368,46 @@ class Calibration:
             warning = (f"the calibrated magnitudes of {where} spread by {100 * spread:.0f} % RMS (a good calibration "
                        "of the same sensor gives a few %): a calibration of another unit of the same model, or "
                        "strong motion or disturbance in the readings")
+        if problem is None and len(r) >= 20 and med > 0:
+            moved, se, left = self._moved_offset(x, med)
+            own = self.quality.predicted_norm_error_percent / 100 if self.quality is not None else math.nan
+            if moved > MATCH_OFFSET and moved > MATCH_OFFSET_SE * se and not moved <= 3 * own:
+                problem = (f"{where} do not fit this calibration: its offset is {100 * moved:.3g} % of the field "
+                           f"(+-{100 * se:.2g} %) off for them, where the calibration promises "
+                           + (f"{100 * own:.2g} %" if math.isfinite(own) else "far less")
+                           + ": the hard iron moved since it was made (a remount, parts changed near the sensor) "
+                           "or it is another unit's calibration")
+            if problem is None and warning is None and moved > MATCH_OFFSET_WARN and moved > MATCH_OFFSET_SE * se \
+                    and not moved <= 3 * own:
+                warning = (f"this calibration's offset is {100 * moved:.2g} % of the field off for {where}: the hard "
+                           "iron moved a little since it was made; fit them again for the calibration's own accuracy")
+            res = self.quality.residual_rms_percent / 100 if self.quality is not None else math.nan
+            if problem is None and warning is None and left > max(MATCH_SCATTER * res, MATCH_SCATTER_FLOOR):
+                warning = (f"{where} scatter by {100 * left:.3g} % of the field about this calibration, where its own "
+                           f"readings scattered by {100 * res:.2g} %: motion or disturbances in them, or another unit")
         return Match(len(r), med, spread, problem, warning)
+
+    def _moved_offset(self, x: np.ndarray, med: float) -> tuple[float, float, float]:
+        """(|a|, its standard error, RMS left) of the offset move the readings need (module docstring)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            y = self.apply(x) / self.field
+        n = np.linalg.norm(y, axis=1)
+        ok = np.isfinite(n) & (n > 0)
+        if np.count_nonzero(ok) < 20:
+            return 0.0, math.inf, 0.0
+        y, n = y[ok], n[ok]
+        e = n / med - 1.0
+        Z = np.column_stack([-y / n[:, None], np.ones(len(n))])
+        A = Z.T @ Z
+        A += (1e-9 * np.trace(A) + 1e-300) * np.eye(4)
+        th = np.linalg.solve(A, Z.T @ e)
+        left = e - Z @ th
+        s2 = float(left @ left) / max(len(e) - 4, 1)
+        C = s2 * np.linalg.inv(A)
+        a = th[:3]
+        moved = float(np.linalg.norm(a))
+        d = a / moved if moved > 0 else np.array([1.0, 0.0, 0.0])
+        return moved, float(np.sqrt(max(d @ C[:3, :3] @ d, 0.0))), float(np.sqrt(np.mean(left * left)))
 
     def invert(self, calibrated: ArrayLike) -> np.ndarray:
         """The raw readings that calibrate to ``calibrated`` (useful for simulation and tests).
