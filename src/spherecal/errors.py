@@ -22,6 +22,19 @@ class InputError(SpherecalError, ValueError):
 
 
 class InsufficientDataError(SpherecalError):
-    """The readings are valid but cannot determine a calibration (too few, constant, collinear)."""
+    """The readings are valid but cannot determine a calibration (too few, constant, collinear).
+
+    ``reasons``: the names of the refusal rules that held (``changed``, ``undetermined``...; empty for a
+    refusal before the rules); ``changes``: the changes of the calibration found along the recording
+    (:class:`spherecal.quality.Change`), when that is why.
+    """
 
     exit_code = 3
+
+    def __init__(self, message: str = "", *, reasons: tuple = (), changes: tuple = ()):
+        super().__init__(message)
+        self.reasons = tuple(reasons)
+        self.changes = tuple(changes)
+
+    def __reduce__(self):  # across processes (the live page's worker, a fleet's) with its reasons
+        return (type(self), (str(self),), {"reasons": self.reasons, "changes": self.changes})

@@ -193,3 +193,27 @@ def test_a_fit_lost_with_its_process_is_tried_again():
     assert results == [True] * LOST_RETRIES + [False, False]
     assert len(calls) == LOST_RETRIES + 1
     assert "not tried again" in s.sensors["magnetometer"].fit_error
+
+
+def test_a_changed_sensor_is_timed_and_the_readings_since_it_kept():
+    # a board remounted half-way through a live session: the preview says when the offset moved, the
+    # final fit refuses it as 'changed', and keeping the readings since the change fits the board as it is
+    from spherecal.simulate_hand import simulate_hand, with_change
+
+    rec = with_change(simulate_hand(3000, seed=3), "jump", 0.1)
+    s = LiveSession(sensor="magnetometer")
+    t0 = 1_700_000_000.0
+    for k, r in enumerate(rec.raw):
+        s.feed_line(",".join(f"{v:.5f}" for v in r), arrival=t0 + k / 50)
+    s.refit()
+    d = s.sensors["magnetometer"]
+    ch = d.cal.quality.changes
+    assert len(ch) == 1 and ch[0].kind == "offset" and ch[0].index == 1500
+    assert ch[0].time == pytest.approx(t0 + 30.0, abs=0.05)
+    assert any(w.startswith("refusal rule overridden (checks off): changed:") for w in d.cal.quality.warnings)
+    s.refit(final=True)
+    assert d.cal is None and "changed:" in d.fit_error
+    assert s.keep_since("magnetometer", ch[0].time) == 1500
+    s.refit(final=True)
+    assert d.cal is not None and not d.cal.quality.changes
+    assert max(rec.error(d.cal)["rms"][1:]) < 0.002  # the board as it is now (after the change)

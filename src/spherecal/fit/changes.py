@@ -295,8 +295,36 @@ def change_points(Z, e, w, s2: float, m: int, gate: float, block: int = 1):
         if moved == cps:
             break
         cps = moved
+    cps = _merge_pairs(sums, _eliminate(sums, cps, lrv, gate), lrv, mb)
     cps = _eliminate(sums, cps, lrv, gate)
     return cps, _tests(sums, cps, lrv), lrv, sums
+
+
+def _merge_pairs(sums: _Sums, cps: list, lrv: float, m: int) -> list:
+    """Two change points around a short stretch (under 3 minimum lengths) that one change explains as
+    well (the second adds less than eq. (3)'s significance) are that one change: a change where the
+    device pointed across the move is seen on both sides of it."""
+    cps = list(cps)
+    merged = True
+    while merged and len(cps) >= 2:
+        merged = False
+        edges = _edges(cps, sums.n)
+        for j in range(1, len(edges) - 2):
+            a, c1, c2, b = edges[j - 1], edges[j], edges[j + 1], edges[j + 2]
+            if c2 - c1 >= 3 * m:
+                continue
+            two = sum(float(_solve(*sums.window(lo, hi))[0]) for lo, hi in ((a, c1), (c1, c2), (c2, b)))
+            t = np.arange(a + m, b - m + 1)
+            if not len(t):
+                continue
+            T = sums.split(np.full(len(t), a), t, np.full(len(t), b))
+            k = int(np.argmax(T))
+            one = float(T[k]) + float(_solve(*sums.window(a, b))[0])
+            if (two - one) / lrv < SIGNIFICANCE:
+                cps = sorted(set(cps[:j - 1] + [int(t[k])] + cps[j + 1:]))
+                merged = True
+                break
+    return cps
 
 
 def _eliminate(sums: _Sums, cps: list, lrv: float, gate: float) -> list:

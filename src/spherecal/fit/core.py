@@ -241,7 +241,9 @@ def judge(cal: Calibration, nominal_gain: float | None, enforce: bool, outlier_s
                 f"{'field' if cal.sensor == 'magnetometer' else 'gravity'} of {radius * factor(physical(cal.units), target):.3g} "
                 f"{target}; read as {meant} they give {radius * factor(meant, target):.3g} {target}, as expected: "
                 f"state the unit {meant} (--units {meant}, --mag-units/--acc-units {meant} in fit-pair)")
-        raise InsufficientDataError("samples: these readings cannot support a calibration: " + "; ".join(reasons))
+        raise InsufficientDataError("samples: these readings cannot support a calibration: " + "; ".join(reasons),
+                                    reasons=tuple(dict.fromkeys(r.split(":", 1)[0] for r in reasons)),
+                                    changes=q.changes)
     extra = [f"refusal rule overridden (checks off): {r}" for r in reasons] + checks.notes(**kw)
     extra = [w for w in extra if w not in q.warnings]  # judged again (a covariate or gyro-aided fit's result)
     if not extra:

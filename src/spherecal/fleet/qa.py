@@ -245,7 +245,11 @@ def fleet_qa(rows: list[dict], previous: list[dict] | None = None, *, threshold:
                 flag(r, "drift", "heading_change_deg", head, None, max_heading_drift,
                      f"heading changed up to {head:.3g} deg since the previous run (limit {max_heading_drift:g} deg)")
     counts = {s: sum(1 for r in rows if r.get("status") == s) for s in ("ok", "refused", "error")}
-    return {"thresholds": {"robust_z": threshold, "min_group": MIN_GROUP, "max_residual_percent": max_residual,
+    reasons: dict = {}
+    for r in rows:
+        for name in r.get("reasons") or []:
+            reasons[name] = reasons.get(name, 0) + 1
+    return {"reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),"thresholds": {"robust_z": threshold, "min_group": MIN_GROUP, "max_residual_percent": max_residual,
                            "min_coverage_percent": min_coverage, "max_offset_drift_percent": max_offset_drift,
                            "max_heading_drift_deg": max_heading_drift},
             "counts": counts, "groups": group_info, "flags": flags, "drift": drifts,
@@ -267,7 +271,9 @@ def summary_text(qa: dict, limit: int = 20) -> str:
     str
     """
     c, t = qa["counts"], qa["thresholds"]
-    lines = [f"fleet QA: {c['ok']} ok, {c['refused']} refused, {c['error']} error; {qa['flagged_devices']} unit(s) "
+    why = qa.get("reasons") or {}
+    refused = f"{c['refused']} refused" + (f" ({', '.join(f'{k} {v}' for k, v in why.items())})" if why else "")
+    lines = [f"fleet QA: {c['ok']} ok, {refused}, {c['error']} error; {qa['flagged_devices']} unit(s) "
              f"flagged (outliers: robust z over the fleet, |z| > {t['robust_z']:g}; residual > "
              f"{t['max_residual_percent']:g} %; coverage < {t['min_coverage_percent']:g} %)"]
     for f in qa["flags"][:limit]:

@@ -5,7 +5,9 @@ Columns (:data:`COLUMNS`; a figure the fit did not give is null):
 
 * identity: ``device``, ``session``, ``sensor``;
 * outcome: ``status`` (``ok``, ``refused``: the readings cannot support a calibration, ``error``: the
-  input or the settings are wrong, or the worker failed), ``message`` (why, and what to do);
+  input or the settings are wrong, or the worker failed), ``message`` (why, and what to do),
+  ``reasons`` (list: the refusal rules that held, e.g. ``changed``), ``changes`` (list: each change of the
+  calibration found along the recording, in words; empty on a stationary one);
 * calibration (``calibrated = matrix @ (raw - offset)``): ``offset_x`` ... ``offset_z``,
   ``matrix_00`` ... ``matrix_22`` (row, column), ``field``, ``units``, ``calibrated_units``, ``model``,
   ``method``;
@@ -41,6 +43,7 @@ QUALITY = ["residual_percent", "residual_cv_percent", "coverage_percent", "predi
            "predicted_norm_error_max_percent", "predicted_direction_error_deg", "predicted_heading_error_deg"]
 # column -> pyarrow type name ("string", "float64", "int64", "list")
 COLUMNS = {"device": "string", "session": "string", "sensor": "string", "status": "string", "message": "string",
+           "reasons": "list", "changes": "list",
            **{c: "float64" for c in OFFSET + MATRIX}, "field": "float64", "units": "string",
            "calibrated_units": "string", "model": "string", "method": "string",
            **{c: "float64" for c in QUALITY + STD}, "warnings": "list", "n_readings": "int64", "n_outliers": "int64",

@@ -175,9 +175,11 @@ def fit_unit(unit: Unit, base: dict, known: tuple | None = None, device_column: 
                 cal = fit_readings(rec, s, source=source)
             else:
                 cal = fit_file(unit.input, s)
-        row.update(calibration_row(cal), status="ok", message="")
+        row.update(calibration_row(cal), status="ok", message="", reasons=[],
+                   changes=[c.describe() for c in (cal.quality.changes if cal.quality is not None else ())])
     except InsufficientDataError as exc:
-        row.update(status="refused", message=str(exc))
+        row.update(status="refused", message=str(exc), reasons=list(exc.reasons),
+                   changes=[c.describe() for c in exc.changes])
     except InputError as exc:
         row.update(status="error", message=str(exc))
     except MemoryError:

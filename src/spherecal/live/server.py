@@ -155,7 +155,9 @@ def _fit_payload(d) -> dict:
             "predicted_norm": q.predicted_norm_error_percent, "predicted_direction": q.predicted_direction_error_deg,
             "predicted_heading": q.predicted_heading_error_deg, "offset_std": list(q.offset_std),
             "outliers": q.n_outliers, "warnings": list(q.warnings), "advice": q.advice,
-            "held": list(q.held)},
+            "held": list(q.held), "short_term_noise": q.short_term_noise_percent,
+            "model_error": q.model_error_percent,
+            "changes": [dict(c.to_dict(), text=c.describe()) for c in q.changes]},
     })
     return json.loads(strict_json(out, default=float))
 
@@ -324,7 +326,7 @@ class LiveServer:
 
         action = body.get("action")
         if not isinstance(action, str):
-            raise BadMessage("action: expected pause, resume, clear, drop, save or send")
+            raise BadMessage("action: expected pause, resume, clear, drop, keep_since, save or send")
         s = self.session
         if action == "pause":
             s.set_paused(True)
@@ -335,6 +337,10 @@ class LiveServer:
         elif action == "drop":
             secs = _field_number({"seconds": 5, **body}, "seconds", lo=0, hi=1e9)
             s.drop_last(min(float(secs), 3600.0))
+        elif action == "keep_since":  # the readings since a change the fit found
+            sensor = _field_sensor(body)
+            when = _field_number(body, "time", lo=0, hi=1e12)
+            s.keep_since(sensor, float(when))
         elif action == "save":
             try:
                 return web.json_response(await asyncio.to_thread(s.save), dumps=strict_json)
@@ -351,7 +357,7 @@ class LiveServer:
             ok = await asyncio.to_thread(self.source.write, line.encode())
             return web.json_response({"sent": line.strip(), "ok": bool(ok)}, dumps=strict_json)
         else:
-            raise BadMessage("action: expected pause, resume, clear, drop, save or send")
+            raise BadMessage("action: expected pause, resume, clear, drop, keep_since, save or send")
         for c in self.clients.values():
             c["reset"] = True
         return web.json_response({"ok": True, "state": self._state()}, dumps=strict_json)

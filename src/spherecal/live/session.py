@@ -128,6 +128,24 @@ class LiveSession:
             self.sensors = {}
             self.version += 1
 
+    def keep_since(self, sensor: str, when: float) -> int:
+        """Drop the readings of ``sensor`` that arrived before ``when`` (seconds since the epoch, as
+        a change found in them is timed): what a changed sensor left is kept. Returns the readings kept."""
+        with self.lock:
+            d = self.sensors.get(sensor)
+            if d is None:
+                return 0
+            x, t, ids = d.view()
+            first = int(np.searchsorted(t, float(when)))
+            keep = d.n - first
+            for name in ("xyz", "t", "ids"):
+                arr = getattr(d, name)
+                arr[:keep] = arr[first:d.n]
+            d.n = keep
+            d.cal, d.fit_n, d.fit_final = None, -1, False
+            self.version += 1
+            return keep
+
     def drop_last(self, seconds: float):
         with self.lock:
             cut = time.time() - float(seconds)
@@ -154,9 +172,10 @@ class LiveSession:
                 if d is None:
                     continue
                 x = d.xyz[:d.n].copy()
+                t = d.t[:d.n].copy()
                 if len(x) == d.fit_n and (d.fit_final or not final):
                     continue
-            kw = dict(self.fit_kwargs)
+            kw = dict(self.fit_kwargs, time=t)  # arrival times: a change is timed by the clock
             full = final or len(x) <= FULL_PREVIEW_READINGS
             if not final:
                 kw.setdefault("checks", False)  # a preview shows progress; the refusal reasons become warnings
