@@ -25,14 +25,15 @@ class EmptyRegion:
         return {"cells": self.cells, "direction": list(self.direction), "around": self.around}
 
 
-CHANGE_KINDS = ("offset", "gain", "offset and gain", "drift", "switching", "states")
+CHANGE_KINDS = ("offset", "gain", "offset and gain", "drift", "switching", "states", "ellipsoid")
 
 
 @dataclass(frozen=True)
 class Change:
     """A change of the calibration found in a recording (:func:`spherecal.fit.changes.examine`).
 
-    ``kind`` is one of :data:`CHANGE_KINDS`; ``index`` the row (of the input) of the first reading after
+    ``kind`` is one of :data:`CHANGE_KINDS` (``ellipsoid``: a stretch of readings on another ellipsoid,
+    too far from the calibration for the robust fit to keep); ``index`` the row (of the input) of the first reading after
     the change (a drift: its first reading; switching states: the first switch) and ``time`` its
     time stamp when the recording has one; ``end_index`` / ``end_time`` the last reading a drift or
     a switching spans; ``size_percent`` the change of |calibrated| it causes, RMS over the readings
@@ -85,6 +86,13 @@ class Change:
             what.append(f"the gain by {self.gain_percent:+.1f} %")
         moved = " and ".join(what) if what else "the calibration"
         size = f"|calibrated| by {self.size_percent:.1f} % of the field"
+        if self.kind == "ellipsoid":
+            def at(i, t):
+                return f"{i}" + (f" (t = {t:.2f} s)" if t is not None else "")
+            end = f"reading {at(self.end_index, self.end_time)}" if self.end_index is not None else "the end"
+            return (f"readings {at(self.index, self.time)} to {end}, {self.count} of them, lie off the ellipsoid "
+                    f"the other readings follow by {self.size_percent:.1f} % of the field RMS, too far to be the same "
+                    "calibration (another session, a remount)")
         if self.kind == "drift":
             return f"a drift {self.where()}: {moved} moved steadily, {size} end to end"
         if self.kind == "switching":

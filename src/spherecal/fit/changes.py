@@ -478,7 +478,9 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
     changes: list = []
     segments = ((int(rows[0]), int(rows[-1]) + 1, 0),)
     aside = float(np.mean(~fitted[distinct]))
-    if (ordered and (model_error > 0 or aside >= ASIDE_SHARE)) or sparse:
+    if ordered and aside >= ASIDE_SHARE:  # stretches of readings the fit set aside: another ellipsoid
+        changes, segments = _aside_stretches(e, fitted, rows, time, segments)
+    if not changes and ((ordered and (model_error > 0 or aside >= ASIDE_SHARE)) or sparse):
         e = e - smooth_part(u, e, fd)  # what a function of the direction explains is no change in time
         keep = distinct & (fitted | (np.abs(e) < 0.5))
         idx = np.flatnonzero(keep)
@@ -514,7 +516,8 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
                               int(rows[idx[b]]) if b < len(idx) else int(rows[-1]) + 1, k)
                              for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])))
     if not changes and len(e[fd]) >= MIN_MIXTURE:
-        sel = np.flatnonzero(fd)
+        # the readings the fit kept and those near it (a state the screen set aside is one of the two)
+        sel = np.flatnonzero(distinct & (fitted | (np.abs(e) < 0.5)))
         ws = dwell_weights(u[sel])
         try_mix = model_error >= 0.5 * noise if ordered else _moments_suspect(e[sel], ws)
         if try_mix:
@@ -530,6 +533,64 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
                 if runs:
                     segments = runs
     return TimeCheck(ordered, noise, res, model_error, tuple(changes), segments, checked=ordered or sparse)
+
+
+def _rate_splits(a: np.ndarray, m: int) -> list:
+    """Change points of the share of set-aside readings (binary segmentation of a Bernoulli rate: a
+    split is kept when its likelihood ratio exceeds 50 and the shares differ by at least one half)."""
+    n = len(a)
+    c = np.concatenate([[0.0], np.cumsum(a)])
+
+    def ll(k, N):
+        p = np.clip(k / np.maximum(N, 1), 1e-12, 1 - 1e-12)
+        return k * np.log(p) + (N - k) * np.log(1 - p)
+
+    out, stack = [], [(0, n)]
+    while stack:
+        lo, hi = stack.pop()
+        t = np.arange(lo + m, hi - m + 1)
+        if not len(t):
+            continue
+        kL, kR = c[t] - c[lo], c[hi] - c[t]
+        nL, nR = t - lo, hi - t
+        LR = 2 * (ll(kL, nL) + ll(kR, nR) - ll(c[hi] - c[lo], hi - lo))
+        j = int(np.argmax(LR))
+        if LR[j] >= 50 and abs(kL[j] / nL[j] - kR[j] / nR[j]) >= 0.5:
+            out.append(int(t[j]))
+            stack += [(lo, int(t[j])), (int(t[j]), hi)]
+    return sorted(out)
+
+
+def _aside_stretches(e, fitted, rows, time, segments):
+    """Stretches of at least 5 % of the readings (and 40) of which the fit set aside most: a part of
+    the recording on another ellipsoid, too far from this one for the robust fit to keep it (sessions
+    appended far apart, a remount); found as change points of the share set aside. (changes,
+    segments) as :func:`examine` returns them."""
+    n = len(e)
+    m = max(MIN_SEGMENT, int(SEGMENT_SHARE * n))
+    a = (~fitted).astype(float)
+    cuts = [0, *_rate_splits(a, m), n]
+    spans = [(lo, hi, float(a[lo:hi].mean())) for lo, hi in zip(cuts[:-1], cuts[1:])]
+    if not any(p >= 0.5 for _, _, p in spans):
+        return [], segments
+    merged: list = []  # neighbouring spans of the same kind (mostly set aside, or mostly fitted) joined
+    for lo, hi, p in spans:
+        off = p >= 0.5
+        if merged and merged[-1][2] == off:
+            merged[-1] = (merged[-1][0], hi, off)
+        else:
+            merged.append((lo, hi, off))
+    changes, out, part = [], [], 1
+    for lo, hi, off in merged:
+        end = int(rows[hi]) if hi < n else int(rows[-1]) + 1
+        out.append((int(rows[lo]), end, part if off else 0))
+        if off:
+            i, ti = _at(lo, rows, time)
+            j, tj = (_at(hi, rows, time) if hi < n else (None, None))
+            size = float(np.sqrt(np.mean(np.minimum(e[lo:hi] ** 2, 1.0))))
+            changes.append(Change("ellipsoid", i, ti, 100 * size, end_index=j, end_time=tj, count=int(hi - lo)))
+            part += 1
+    return changes, tuple(out)
 
 
 def _offset_gain(d, cov, matrix, field):

@@ -78,7 +78,7 @@ EARTH_FIELD_UT = (22.0, 67.0)  # WMM2025, everywhere on the Earth's surface
 PRENORMALISED_PERCENT = 0.05
 MAX_SATURATED = 0.2  # spherecal.fit.rails.MAX_SATURATED
 MODEL_ERROR_PERCENT = 1.0
-STEP_KINDS = ("offset", "gain", "offset and gain")
+STEP_KINDS = ("offset", "gain", "offset and gain", "ellipsoid")
 
 
 def raw_radius(matrix, field) -> float:
