@@ -107,3 +107,23 @@ def test_wrong_types_in_a_file_are_named(change, message):
     d = {**Calibration.identity(1.0).to_dict(), **change}
     with pytest.raises(InputError, match=message):
         Calibration.from_dict(d)
+
+
+def test_match_tells_a_moved_hard_iron_from_another_site():
+    from spherecal.simulate_hand import simulate_hand
+
+    rec = simulate_hand(3000, seed=1)
+    cal = spherecal.fit(rec.raw, sensor="magnetometer", units="uT")
+    assert cal.match(rec.raw).problem is None and cal.match(rec.raw).warning is None
+    # the same sensor at a site whose field is 20 % stronger: a uniform gain, not a mismatch
+    strong = cal.invert(cal.apply(rec.raw) * 1.2)
+    m = cal.match(strong)
+    assert m.problem is None and m.warning is None and m.median_ratio == pytest.approx(1.2, rel=1e-3)
+    # the hard iron moved by 26 % of the field (a remount, another unit of the model): exit 3 in apply
+    moved = simulate_hand(3000, seed=2, offset=(0.46, -0.1, 0.4)).raw
+    m = cal.match(moved)
+    assert m.problem is not None and "offset is 2" in m.problem and "hard iron moved" in m.problem
+    # by 3 %: a warning, not a refusal
+    little = simulate_hand(3000, seed=3, offset=(0.23, -0.1, 0.4)).raw
+    m = cal.match(little)
+    assert m.problem is None and m.warning is not None and "moved a little" in m.warning

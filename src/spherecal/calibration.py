@@ -1,4 +1,4 @@
-"""The calibration result: an immutable offset + matrix with an explicit convention.
+r"""The calibration result: an immutable offset + matrix with an explicit convention.
 
 Convention (the only one inside spherecal)::
 

@@ -24,17 +24,27 @@ class InputError(SpherecalError, ValueError):
 class InsufficientDataError(SpherecalError):
     """The readings are valid but cannot determine a calibration (too few, constant, collinear).
 
-    ``reasons``: the names of the refusal rules that held (``changed``, ``undetermined``...; empty for a
-    refusal before the rules); ``changes``: the changes of the calibration found along the recording
-    (:class:`spherecal.quality.Change`), when that is why.
+    Parameters
+    ----------
+    message : str
+        Why, and what to record instead.
+    reasons : tuple of str
+        The names of the refusal rules that held (``changed``, ``undetermined``...; empty for a
+        refusal before the rules), kept as the attribute ``reasons``.
+    changes : tuple
+        The changes of the calibration found along the recording (:class:`spherecal.quality.Change`),
+        when that is why, kept as the attribute ``changes``.
+    segments : tuple
+        The recording's stationary stretches (first row, last row + 1, part), kept as ``segments``.
     """
 
     exit_code = 3
 
-    def __init__(self, message: str = "", *, reasons: tuple = (), changes: tuple = ()):
+    def __init__(self, message: str = "", *, reasons: tuple = (), changes: tuple = (), segments: tuple = ()):
         super().__init__(message)
         self.reasons = tuple(reasons)
         self.changes = tuple(changes)
+        self.segments = tuple(segments)
 
     def __reduce__(self):  # across processes (the live page's worker, a fleet's) with its reasons
-        return (type(self), (str(self),), {"reasons": self.reasons, "changes": self.changes})
+        return (type(self), (str(self),), {"reasons": self.reasons, "changes": self.changes, "segments": self.segments})

@@ -330,3 +330,24 @@ def test_defaults_are_those_of_spherecal_fit():
 
     args = build_parser().parse_args(["fit", "x.csv"])
     assert {k: getattr(args, k) for k in DEFAULTS} == DEFAULTS
+
+
+def test_a_changed_recording_is_refused_with_its_reason_and_changes(client, tmp_path):
+    # the verdicts of spherecal fit, row by row: a unit whose board was remounted during its session is
+    # refused as 'changed' with what moved; a stationary one is fitted with no change
+    from spherecal.simulate_hand import simulate_hand, with_change
+
+    d = tmp_path / "line"
+    for name, rec in (("calm", simulate_hand(2000, seed=1)), ("remounted", with_change(simulate_hand(2000, seed=2), "jump", 0.1))):
+        (d / name).mkdir(parents=True)
+        np.savetxt(d / name / "s1.csv", np.column_stack([rec.time, rec.raw]), delimiter=",", header="t_s,x,y,z",
+                   comments="", fmt="%.9g")
+    out = tmp_path / "cal.parquet"
+    fleet.run(str(d), str(out), device_pattern=PATTERN, client=client)
+    rows = {r["device"]: r for r in table.read_table(str(out))}
+    assert rows["calm"]["status"] == "ok" and list(rows["calm"]["changes"]) == [] and list(rows["calm"]["reasons"]) == []
+    r = rows["remounted"]
+    assert r["status"] == "refused" and list(r["reasons"]) == ["changed"]
+    assert len(r["changes"]) == 1 and "the offset by" in r["changes"][0] and "(t = " in r["changes"][0]
+    qa = json.loads(Path(fleet.qa_paths(str(out))[0]).read_text())
+    assert qa["reasons"] == {"changed": 1}

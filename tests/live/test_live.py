@@ -314,3 +314,35 @@ def test_http_port_in_use_is_a_usage_error(tmp_path):
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip() == (f"spherecal live: error: --http-port {port}: the port is in use by another program; "
                                 "choose another port or 0 (any free port)")
+
+
+def test_the_page_says_when_the_sensor_changed_and_keeps_the_readings_since(browser, tmp_path):
+    # a board remounted half-way through: the page names the time the offset moved, and one click keeps
+    # the readings since then; the fit of those describes the board as it is now
+    from spherecal.simulate_hand import simulate_hand, with_change
+
+    rec = with_change(simulate_hand(3000, seed=3), "jump", 0.1)
+    path = tmp_path / "remounted.csv"
+    np.savetxt(path, rec.raw, delimiter=",", header="x,y,z", comments="", fmt="%.5f")
+    proc, base, token = start_live("--replay", path, "--rate", "3000", "--sensor", "magnetometer")
+    try:
+        page = browser.new_page(viewport={"width": 1300, "height": 1000})
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{base}?token={token}")
+        page.wait_for_selector("#changed-magnetometer", state="visible", timeout=60000)
+        page.wait_for_function("() => document.getElementById('sensor-magnetometer').querySelector('.n')"
+                               ".textContent.startsWith('3000 readings')", timeout=60000)
+        page.wait_for_selector("#keep-magnetometer", timeout=30000)
+        text = page.text_content("#changed-magnetometer")
+        assert "The sensor changed while recording: the offset moved at" in text and "clear and record again" in text
+        page.screenshot(path=str(ARTIFACTS / "live-changed.png"), full_page=True)
+        page.click("#keep-magnetometer")
+        wait(lambda: 1400 < state(base, token)["sensors"]["magnetometer"]["n"] < 1600)
+        page.wait_for_selector("#changed-magnetometer", state="hidden", timeout=60000)
+        page.wait_for_function("() => document.getElementById('msg').textContent.startsWith('kept the readings since')")
+        assert errors == []
+        page.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)

@@ -81,7 +81,8 @@ def fit_series(args, series, contents):
                        "sha256": io.sha256(args.file), "rows": int(len(xyz)), "message": series.source,
                        "instance": int(series.instance)},
             "log": _log_record(series, contents, args.file)}
-    kw = dict(model=args.model, method=args.method, prior=args.prior, checks=args.checks, metadata=meta)
+    kw = dict(model=args.model, method=args.method, prior=args.prior, checks=args.checks, metadata=meta,
+              time=series.time)
     if series.sensor == "accelerometer":
         motion = _motion_for(contents, series.instance)
         rate = series.metadata.get("rate") or _rate(series.time)
@@ -123,7 +124,7 @@ def _fit_log_extended(args, series, contents, xyz, units, kw):
         meta = {**kw["metadata"], "gyroscope": {"source": motion.source, "frame": motion.frame, "units": "rad/s"}}
         return fit_gyro(xyz, motion.gyro, series.time, opts, gyro_time=motion.time, covariates=cov or None,
                         metadata=meta)
-    return fit_covariates(xyz, cov, opts, metadata=kw["metadata"])
+    return fit_covariates(xyz, cov, opts, metadata=kw["metadata"], time=series.time)
 
 
 def _rate(t):

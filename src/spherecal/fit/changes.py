@@ -1,12 +1,12 @@
-r"""Did the sensor change while it was recorded? Change points, drift and switching states, and the
-short-term noise that tells misfit from noise.
+r"""Did the sensor change while it was recorded? Change points, drift, switching states, stretches
+on another ellipsoid, and the short-term noise that tells misfit from noise.
 
 Every fit assumes one ellipsoid for the whole recording. This module examines a fitted calibration
 against the readings *in the order they were recorded* and finds where that assumption fails: two
 sessions appended into one file, a remount, a motor that switches the hard iron on and off, an
 offset that drifts as the board warms, a range change. It is a pure function of arrays
-(:func:`examine`); the estimator (:mod:`spherecal.fit.core`) turns its findings into the refusal
-reason ``changed``, the ``quality.changes`` list and the model error of the predicted figures.
+(:func:`examine`); the estimator (:mod:`spherecal.fit.core`, step 9) turns its findings into the
+refusal reason ``changed``, the ``quality.changes`` list and the model error of the predicted figures.
 
 Residual and local model
     With the calibration :math:`(b, M, F)`, :math:`y_i = M(x_i - b)/F`, :math:`u_i = y_i/\lVert y_i\rVert`
@@ -20,7 +20,9 @@ Residual and local model
     solution :math:`\hat\theta = A^{-1}g`, :math:`A = \sum w_i z_iz_i^\top`, :math:`g = \sum w_i z_ie_i`,
     and fitting it reduces the residual sum of squares by :math:`R(a, t) = g^\top A^{-1} g`. Both
     come from cumulative sums in O(1) per stretch (a tiny ridge, :math:`10^{-9}\operatorname{tr}A`,
-    keeps stretches that cover one direction solvable: they determine only what they see).
+    keeps stretches that cover one direction solvable: they determine only what they see). What a
+    quadratic function of the direction explains (a model held below the full ellipsoid) is taken
+    out of :math:`e` first: it is no change in time.
 
 Order and short-term noise
     Consecutive identical readings count once. The readings form a trajectory when the median
@@ -36,7 +38,16 @@ Order and short-term noise
     The residual's RMS :math:`\sigma_r` over the fitted readings includes what the model does not
     explain; the **model error** is :math:`m = \sqrt{\max(\sigma_r^2 - (1.15\,\sigma_s)^2, 0)}` (a
     residual up to 1.15 times the short-term noise is noise: the estimate (2) scatters by about
-    10 % on 150 readings). The estimator adds it to the predicted errors.
+    10 % on 150 readings). The estimator adds it to the predicted errors. When the readings are no
+    trajectory (in random order, or a sparse sample of a streamed file) the residual stands in for
+    :math:`\sigma_s` and there is no model error.
+
+Stretches the fit set aside
+    A part of the recording far enough from the rest (sessions far apart, a remount) is set aside
+    by the robust fit as outliers, and the calibration is that of the other part. The share of
+    readings set aside is segmented in time (binary segmentation of a Bernoulli rate; a split holds
+    when its likelihood ratio exceeds 50 and the shares either side differ by one half): a stretch
+    of 5 % of the readings or more, mostly set aside, is a change of kind ``ellipsoid``.
 
 Change points (persistent changes)
     The moving-sum statistic of scale :math:`h` (MOSUM; Eichinger & Kirch 2018) at :math:`t`,
@@ -59,11 +70,14 @@ Change points (persistent changes)
     (the first-order bias removed). The first test is significance against everything the residuals
     hold, correlated misfit included; the second, that the change matters: a change of the residual
     below 1.5 % of the field, or below the noise of one reading, shifts the calibration by less than
-    the model error already reports. Stretches are at least 5 % of the readings long (and 40
-    readings), so a burst of motion or a dwell is not a change; a reading's weight is 1, less in a
-    direction cell (400 equal-area cells) visited more than three times as often as the median cell,
-    so that a still period counts as much as one well-visited direction, as in the fit's spread
-    subsample.
+    the model error already reports. Two change points around a stretch shorter than 3 minimum
+    lengths that one change point explains as well (the second adds less than 400 long-run
+    variances) are that one. Where a change happened is uncertain where the device pointed across
+    the move: the splits whose statistic is within 10 long-run variances of the best (Bai 1997) belong
+    to no stationary stretch. Stretches are at least 5 % of the readings long (and 40 readings), so
+    a burst of motion is not a change; a reading's weight is 1, less in a direction cell (400
+    equal-area cells) visited more than three times as often as the median cell, so that a still
+    period counts as much as one well-visited direction, as in the fit's spread subsample.
 
 Drift
     The same model with :math:`\theta` linear in time, :math:`e_i \approx z_i^\top(\theta_0 + s_i\theta_1)`,
@@ -74,19 +88,25 @@ Drift
 Switching states
     A device whose offset switches between two values (a motor, a heater, a relay) at any rate, or
     readings of two sessions in random order, give residuals drawn from two states,
-    :math:`e_i \sim \pi N(z_i^\top\theta_1, \sigma^2) + (1-\pi)N(z_i^\top\theta_2, \sigma^2)`: a
-    mixture of regressions, fitted by EM (Dempster, Laird & Rubin 1977; De Veaux 1989), started
-    from the direction of the largest excess variance of :math:`e^2` over :math:`u_iu_i^\top`. It is
-    tried when nothing above explains a model error of at least half the short-term noise, or, for
-    readings in no time order, when the residuals' skewness or kurtosis is 4 standard errors from a
-    normal distribution's; the states are two when the likelihood ratio exceeds 60, the states'
-    separation :math:`\lVert z^\top(\theta_1 - \theta_2)\rVert_\mathrm{RMS}` exceeds both 3 within-state
-    noise levels and :math:`\max(1.5\,\%, \sigma_s)`, and the smaller state holds 5 % of the readings.
-    In a trajectory the states' sequence gives the number of switches.
+    :math:`e_i \sim \pi N(q_i^\top\beta_1, \sigma^2) + (1-\pi)N(q_i^\top\beta_2, \sigma^2)`, with
+    :math:`q_i` every quadratic function of :math:`u_i` (the fit of both states at once bends the
+    shared ellipsoid, and each state sees that bend differently): a mixture of regressions, fitted by
+    EM (Dempster, Laird & Rubin 1977; De Veaux 1989) from the direction of the largest excess
+    variance of :math:`e^2` over :math:`u_iu_i^\top`, from each sensor axis and from two random
+    directions (the start that ends with the highest likelihood wins). It is tried when nothing
+    above explains a model error of at least half the short-term noise, or, for readings in no time
+    order, when the residuals' skewness or kurtosis is 4 standard errors from a normal
+    distribution's; the states are two when the likelihood ratio exceeds 60, the states' separation
+    :math:`\lVert q^\top(\beta_1 - \beta_2)\rVert_\mathrm{RMS}` exceeds both 4 within-state noise levels
+    (a continuous wander of the gain splits into two overlapping states, 3 levels apart) and
+    :math:`\max(1.5\,\%, \sigma_s)`, and the smaller state holds 5 % of the readings. In a trajectory
+    the states' sequence gives the switches (counted on the readings the states tell apart) and the
+    stretches of each state.
 
 References: G. C. Chow, Econometrica 28 (1960) 591; J. Bai & P. Perron, Econometrica 66 (1998) 47;
 T. J. Vogelsang, J. Econometrics 88 (1999) 283; B. Eichinger & C. Kirch, Bernoulli 24 (2018) 526;
-J. Rice, Ann. Statist. 12 (1984) 1215; R. D. De Veaux, Comput. Stat. Data Anal. 8 (1989) 227.
+J. Bai, Rev. Econ. Stat. 79 (1997) 551; J. Rice, Ann. Statist. 12 (1984) 1215; R. D. De Veaux, Comput. Stat. Data Anal. 8 (1989) 227;
+A. P. Dempster, N. M. Laird & D. B. Rubin, J. R. Stat. Soc. B 39 (1977) 1.
 """
 
 from __future__ import annotations
@@ -108,7 +128,7 @@ SIGNIFICANCE = 400.0  # eq. (3): a change's statistic in long-run variances
 MIN_SIZE = 0.015  # eq. (3): the smallest change of |y| that is reported (RMS over the readings it affects)
 MAX_BLOCKS = 4096  # the scan works on at most this many blocks of consecutive readings
 DWELL = 3.0  # a direction cell visited more than this many times as often as the median cell is a dwell
-MIX_LR, MIX_SEPARATION, MIX_SHARE, MIX_MOMENTS = 60.0, 3.0, 0.05, 4.0
+MIX_LR, MIX_SEPARATION, MIX_SHARE, MIX_MOMENTS = 60.0, 4.0, 0.05, 4.0
 MIN_MIXTURE = 100  # readings, below which no mixture is fitted
 ASIDE_SHARE = 0.01  # readings set aside by the fit, above which a stationary-looking residual is examined
 
@@ -121,8 +141,9 @@ class TimeCheck:
     (2) and ``residual`` the residual RMS, relative to the field (``noise`` NaN when not ordered);
     ``model_error`` the part of the residual the noise does not explain; ``changes`` the changes
     found (a tuple of :class:`Change`); ``segments`` the stationary stretches as (first row, last row + 1,
-    part) of the input, ``part`` numbering the calibrations (a step change starts a new part; two
-    switching states alternate between parts 0 and 1); ``checked`` False when the order of the readings allowed no test of time.
+    part) of the input, ``part`` numbering the calibrations (a step change starts a new part, and the
+    readings where it could have happened belong to neither; two switching states alternate between
+    parts 0 and 1); ``checked`` False when the order of the readings allowed no test of time.
     """
 
     ordered: bool
@@ -274,12 +295,13 @@ def _tests(sums: _Sums, cps: list, lrv: float) -> list:
     return out
 
 
-def change_points(Z, e, w, s2: float, m: int, gate: float, block: int = 1):
+def change_points(Z, e, w, s2: float, m: int, gate: float, block: int = 1, extra=()):
     """Persistent change points of a residual series (positions in readings), with (W, v) of each,
-    the long-run variance of the residuals they leave and the sums (see the module docstring)."""
+    the long-run variance of the residuals they leave and the sums (see the module docstring);
+    ``extra``: more candidates (positions in readings)."""
     sums = _Sums(Z, e, w, block)
     n, mb = sums.n, max(1, -(-m // block))
-    cps: list = []
+    cps: list = sorted({int(p) // block for p in extra if mb <= int(p) // block <= n - mb})
     for h in sorted({mb, max(mb, n // 8), max(mb, n // 3)}):  # small scales first
         if 2 * h > n:
             continue
@@ -298,6 +320,23 @@ def change_points(Z, e, w, s2: float, m: int, gate: float, block: int = 1):
     cps = _merge_pairs(sums, _eliminate(sums, cps, lrv, gate), lrv, mb)
     cps = _eliminate(sums, cps, lrv, gate)
     return cps, _tests(sums, cps, lrv), lrv, sums
+
+
+def uncertain(sums: _Sums, cps: list, lrv: float, m: int) -> list:
+    """For each change point, the positions (first, last + 1) where it could be as well: the splits
+    of the stretch between its neighbours whose statistic is within 10 long-run variances of the best
+    (the likelihood-ratio interval of a break date, Bai 1997): where the device pointed across the
+    move the readings cannot say when it happened."""
+    mb = max(1, -(-m // sums.block))
+    edges = _edges(cps, sums.n)
+    out = []
+    for j in range(1, len(edges) - 1):
+        a, b = edges[j - 1], edges[j + 1]
+        t = np.arange(a + mb, b - mb + 1)
+        T = sums.split(np.full(len(t), a), t, np.full(len(t), b))
+        near = t[T >= T.max() - 10 * lrv]
+        out.append((int(near.min()) * sums.block, int(near.max() + 1) * sums.block))
+    return out
 
 
 def _merge_pairs(sums: _Sums, cps: list, lrv: float, m: int) -> list:
@@ -357,20 +396,36 @@ def drift(Z, e, w, s):
 
 
 def two_states(Z, e, w, iterations: int = 60):
-    """The two-state mixture of regressions (EM): (likelihood ratio against one state, separation,
-    within-state noise, share of state 1, state-1 probability of each reading, theta_1, theta_2)."""
+    """The two-state mixture of regressions (EM) on the design ``Z`` (:func:`quadratic_design`) from
+    several starts: (likelihood ratio against one state, separation, within-state noise, share of
+    state 1, state-1 probability of each reading, theta_1, theta_2) of the start that ends with the
+    highest likelihood."""
+    u = Z[:, 1:4]
     n = len(e)
-    u = -Z[:, :3]
     Q = np.column_stack([u * u, 2 * u[:, 0] * u[:, 1], 2 * u[:, 0] * u[:, 2], 2 * u[:, 1] * u[:, 2], np.ones(n)])
-    _, q = _wls(Q, e * e, w)  # excess variance as a quadratic form in u: its main axis starts the states apart
+    _, q = _wls(Q, e * e, w)  # excess variance as a quadratic form in u: its main axis is the first start
     S = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
-    v = np.linalg.eigh(S)[1][:, -1]
-    r = (e * (u @ v) > 0).astype(float)
+    starts = [np.linalg.eigh(S)[1][:, -1], *np.eye(3), *np.random.default_rng(0).normal(size=(2, 3))]
     _, th0 = _wls(Z, e, w)
     s0 = max(float(np.average((e - Z @ th0) ** 2, weights=w)), 1e-30)
+    W = float(w.sum())
+    ll0 = -0.5 * W * (np.log(2 * np.pi * s0) + 1)
+    best = None
+    for v in starts:
+        got = _em(Z, e, w, (e * (u @ v) > 0).astype(float), th0, s0, iterations)
+        if best is None or got[0] > best[0]:
+            best = got
+    ll1, r, t1, t2, s2 = best
+    sep = float(np.sqrt(np.average((Z @ (t1 - t2)) ** 2, weights=w)))
+    return 2 * (ll1 - ll0), sep, float(np.sqrt(s2)), float(np.average(r, weights=w)), r, t1, t2
+
+
+def _em(Z, e, w, r, th0, s0, iterations):
+    """EM of the two-state mixture from the state-1 probabilities ``r``: (log-likelihood, r, theta_1,
+    theta_2, within-state variance)."""
     t1 = t2 = th0
     s2 = s0
-    lse = np.zeros(n)
+    lse = np.zeros(len(e))
     for _ in range(iterations):
         pi = float(np.clip(np.average(r, weights=w), 1e-6, 1 - 1e-6))
         _, t1 = _wls(Z, e, w * r + 1e-12)
@@ -386,19 +441,21 @@ def two_states(Z, e, w, iterations: int = 60):
         r = r_new
         if done:
             break
-    W = float(w.sum())
-    ll1 = float(np.sum(w * lse)) - 0.5 * W * np.log(2 * np.pi * s2)
-    ll0 = -0.5 * W * (np.log(2 * np.pi * s0) + 1)
-    sep = float(np.sqrt(np.average((Z @ (t1 - t2)) ** 2, weights=w)))
-    return 2 * (ll1 - ll0), sep, float(np.sqrt(s2)), float(np.average(r, weights=w)), r, t1, t2
+    return float(np.sum(w * lse)) - 0.5 * float(w.sum()) * np.log(2 * np.pi * s2), r, t1, t2, s2
+
+
+def quadratic_design(u: np.ndarray) -> np.ndarray:
+    """Rows (1, u, u_x^2 - u_z^2, u_y^2 - u_z^2, u_x u_y, u_x u_z, u_y u_z): every quadratic function of a
+    unit direction (what an offset, gain and shape perturbation of an ellipsoid does to the residual)."""
+    return np.column_stack([np.ones(len(u)), u, u[:, 0] ** 2 - u[:, 2] ** 2, u[:, 1] ** 2 - u[:, 2] ** 2,
+                            u[:, 0] * u[:, 1], u[:, 0] * u[:, 2], u[:, 1] * u[:, 2]])
 
 
 def smooth_part(u: np.ndarray, e: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    """The part of the residual that is a quadratic function of the direction, (4): 1, u and the
-    products u_j u_k (a model held below the full ellipsoid, a sphere forced on an ellipsoid),
-    fitted on the readings ``sel`` with the dwell weights."""
-    Q = np.column_stack([np.ones(len(u)), u, u[:, 0] ** 2 - u[:, 2] ** 2, u[:, 1] ** 2 - u[:, 2] ** 2,
-                         u[:, 0] * u[:, 1], u[:, 0] * u[:, 2], u[:, 1] * u[:, 2]])
+    """The part of the residual that is a quadratic function of the direction (:func:`quadratic_design`:
+    a model held below the full ellipsoid, a sphere forced on an ellipsoid), fitted on the readings
+    ``sel`` with the dwell weights."""
+    Q = quadratic_design(u)
     i = np.flatnonzero(sel)
     _, beta = _wls(Q[i], e[i], dwell_weights(u[i]))
     return Q @ beta
@@ -415,16 +472,16 @@ def dwell_weights(u: np.ndarray) -> np.ndarray:
     return np.minimum(1.0, typical / counts[cells])
 
 
-def _moments_suspect(e, w) -> bool:
+def _moments_suspect(e) -> bool:
     """Skewness or kurtosis 4 standard errors from a normal distribution's (readings in no order)."""
     n = len(e)
-    m = np.average(e, weights=w)
-    d = e - m
-    v = np.average(d * d, weights=w)
+    d = e - e.mean()
+    d2 = d * d
+    v = float(d2.mean())
     if v <= 0:
         return False
-    skew = np.average(d**3, weights=w) / v**1.5
-    kurt = np.average(d**4, weights=w) / v**2
+    skew = float((d2 * d).mean()) / v**1.5
+    kurt = float((d2 * d2).mean()) / v**2
     return abs(skew) > MIX_MOMENTS * np.sqrt(6.0 / n) or abs(kurt - 3.0) > MIX_MOMENTS * np.sqrt(24.0 / n)
 
 
@@ -458,29 +515,33 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
     fitted = np.ones(n, dtype=bool) if fitted is None else np.asarray(fitted, dtype=bool)
     if n < 8:
         return TimeCheck(False, float("nan"), float("nan"), 0.0, checked=False)
-    y = (x - np.asarray(offset, dtype=float)) @ (np.asarray(matrix, dtype=float).T / float(field))
-    nr = np.sqrt(np.einsum("ij,ij->i", y, y))
+    X = np.ascontiguousarray(x.T)  # columns: the passes below run over contiguous values
+    Y = (np.asarray(matrix, dtype=float) / float(field)) @ (X - np.asarray(offset, dtype=float)[:, None])
+    nr = np.sqrt(Y[0] * Y[0] + Y[1] * Y[1] + Y[2] * Y[2])
     e = nr - 1.0
-    u = y / np.maximum(nr, 1e-300)[:, None]
     distinct = np.ones(n, dtype=bool)
-    distinct[1:] = np.any(x[1:] != x[:-1], axis=1)
-    fd = fitted & distinct
-    if np.count_nonzero(fd) < 8:
+    distinct[1:] = (X[0, 1:] != X[0, :-1]) | (X[1, 1:] != X[1, :-1]) | (X[2, 1:] != X[2, :-1])
+    every_distinct, every_fitted = bool(distinct.all()), bool(fitted.all())
+    fd = distinct if every_fitted else fitted & distinct
+    ed = e if every_distinct and every_fitted else e[fd]
+    if len(ed) < 8:
         return TimeCheck(False, float("nan"), float("nan"), 0.0, checked=False)
-    res = float(np.sqrt(np.mean(e[fd] ** 2)))
-    yd = y[distinct]
-    steps = np.sqrt(np.einsum("ij,ij->i", np.diff(yd, axis=0), np.diff(yd, axis=0)))
+    res = float(np.sqrt(ed @ ed / len(ed)))
+    dY = np.diff(Y if every_distinct else Y[:, distinct], axis=1)
+    steps = np.sqrt(dY[0] * dY[0] + dY[1] * dY[1] + dY[2] * dY[2])
     ordered = not sparse and len(steps) >= 20 and float(median(steps)) < ORDERED_STEP
-    noise = short_term_noise(e[fd]) if ordered else float("nan")
+    u = (Y / np.maximum(nr, 1e-300)).T  # the calibrated directions, rows
+    noise = short_term_noise(ed) if ordered else float("nan")
     model_error = float(np.sqrt(max(res**2 - (MISFIT_RATIO * noise) ** 2, 0.0))) if ordered else 0.0
     floor = noise if ordered else res  # the noise of one reading: short-term, or (sparse) the residual
     gate = max(MIN_SIZE, floor)
     changes: list = []
     segments = ((int(rows[0]), int(rows[-1]) + 1, 0),)
-    aside = float(np.mean(~fitted[distinct]))
+    aside = 0.0 if every_fitted else float(np.mean(~fitted[distinct]))
+    stretches, stretch_segments = [], segments
     if ordered and aside >= ASIDE_SHARE:  # stretches of readings the fit set aside: another ellipsoid
-        changes, segments = _aside_stretches(e, fitted, rows, time, segments)
-    if not changes and ((ordered and (model_error > 0 or aside >= ASIDE_SHARE)) or sparse):
+        stretches, stretch_segments = _aside_stretches(e, fitted, rows, time, segments)
+    if (ordered and (model_error > 0 or aside >= ASIDE_SHARE)) or sparse:
         e = e - smooth_part(u, e, fd)  # what a function of the direction explains is no change in time
         keep = distinct & (fitted | (np.abs(e) < 0.5))
         idx = np.flatnonzero(keep)
@@ -491,9 +552,12 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
         m = max(MIN_SEGMENT, int(SEGMENT_SHARE * len(idx)))
         block = max(1, -(-len(idx) // MAX_BLOCKS))
         found = []
-        if len(idx) >= 2 * m:
-            cps, stats, lrv, sums = change_points(Z, ek, w, floor**2, m, gate, block)
+        if len(idx) >= 2 * m:  # the stretches' ends are candidates too: placed and tested as the others
+            ends = [c.index for c in stretches] + [c.end_index for c in stretches if c.end_index is not None]
+            pos = np.searchsorted(rows[idx], ends) if ends else []
+            cps, stats, lrv, sums = change_points(Z, ek, w, floor**2, m, gate, block, extra=pos)
             found = [(p * block, W, v) for p, (W, v) in zip(cps, stats)]
+            spans = uncertain(sums, cps, lrv, m)
         s = (np.arange(len(idx)) + 0.5) / len(idx) - 0.5
         if time is not None:
             tk = np.asarray(time, dtype=float)[idx]
@@ -512,18 +576,23 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
             for j, (p, W, v) in enumerate(found):
                 changes.append(_step_change(Z, ek, w, cuts[j], p, cuts[j + 2], v, W, idx, rows, time,
                                             matrix, field, lrv))
+            # the stationary stretches leave out where each change could be (its uncertain span)
+            starts = [0, *[min(hi, len(idx) - 1) for _, hi in spans]]
+            ends = [*[lo for lo, _ in spans], len(idx)]
             segments = tuple((int(rows[idx[a]]) if a else int(rows[0]),
                               int(rows[idx[b]]) if b < len(idx) else int(rows[-1]) + 1, k)
-                             for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])))
-    if not changes and len(e[fd]) >= MIN_MIXTURE:
+                             for k, (a, b) in enumerate(zip(starts, ends)) if b > a)
+    if not changes and stretches:  # set aside, and on an ellipsoid eq. (1) does not reach (a remount)
+        changes, segments = list(stretches), stretch_segments
+    if not changes and len(ed) >= MIN_MIXTURE:
         # the readings the fit kept and those near it (a state the screen set aside is one of the two)
         sel = np.flatnonzero(distinct & (fitted | (np.abs(e) < 0.5)))
-        ws = dwell_weights(u[sel])
-        try_mix = model_error >= 0.5 * noise if ordered else _moments_suspect(e[sel], ws)
+        try_mix = model_error >= 0.5 * noise if ordered else _moments_suspect(e[sel])
         if try_mix:
+            ws = dwell_weights(u[sel])
             if not (ordered or sparse):
                 e = e - smooth_part(u, e, fd)
-            Zs = design(u[sel])
+            Zs = quadratic_design(u[sel])  # each state its own quadratic: the shared fit bends both
             LR, sep, within, pi, r, t1, t2 = two_states(Zs, e[sel], ws)
             if (LR >= MIX_LR and sep >= MIX_SEPARATION * within and sep >= gate
                     and MIX_SHARE <= pi <= 1 - MIX_SHARE):
@@ -646,7 +715,8 @@ def _states_change(r, t1, t2, sep, LR, within, Z, sel, rows, time, matrix, field
     state 0 the larger; readings between two runs go to the nearer."""
     state = r > 0.5
     big = bool(np.mean(state) >= 0.5)  # state True is the larger
-    d = t2 - t1 if big else t1 - t2  # from the larger state to the smaller
+    q = t2 - t1 if big else t1 - t2  # from the larger state to the smaller
+    d = np.concatenate([-q[1:4], q[:1]])  # its offset (the u terms) and gain (the constant), as in eq. (1)
     off, gain, axis = _offset_gain(d, np.zeros((4, 4)), matrix, field)
     plain = Change("states", None, None, 100 * sep, off, gain, axis, statistic=LR)
     if not ordered:

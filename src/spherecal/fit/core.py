@@ -243,7 +243,7 @@ def judge(cal: Calibration, nominal_gain: float | None, enforce: bool, outlier_s
                 f"state the unit {meant} (--units {meant}, --mag-units/--acc-units {meant} in fit-pair)")
         raise InsufficientDataError("samples: these readings cannot support a calibration: " + "; ".join(reasons),
                                     reasons=tuple(dict.fromkeys(r.split(":", 1)[0] for r in reasons)),
-                                    changes=q.changes)
+                                    changes=q.changes, segments=q.segments if q.changes else ())
     extra = [f"refusal rule overridden (checks off): {r}" for r in reasons] + checks.notes(**kw)
     extra = [w for w in extra if w not in q.warnings]  # judged again (a covariate or gyro-aided fit's result)
     if not extra:

@@ -62,22 +62,23 @@ def rails(x: np.ndarray) -> tuple[np.ndarray, tuple]:
     """Mask of the readings at a rail of any axis (eq. 1), and the rails (:class:`Rail`)."""
     n = len(x)
     at = np.zeros(n, dtype=bool)
-    found = []
     if n < RAIL_MIN:
         return at, ()
-    for j in range(3):
-        col = x[:, j]
-        hi, lo = float(col.max()), float(col.min())
-        span = hi - lo
+    X = np.ascontiguousarray(x.T)  # columns: every reduction below runs over contiguous values
+    hi, lo = X.max(axis=1), X.min(axis=1)
+    k_hi, k_lo = np.count_nonzero(X == hi[:, None], axis=1), np.count_nonzero(X == lo[:, None], axis=1)
+    found = []
+    for j in range(3):  # only an extreme held by a few readings is looked at further (a free cloud's is held by one)
+        span = float(hi[j] - lo[j])
         if not span > 0:
             continue
-        for v, end, inside in ((hi, "max", (col < hi) & (col >= hi - RAIL_BAND * span)),
-                               (lo, "min", (col > lo) & (col <= lo + RAIL_BAND * span))):
-            hit = col == v
-            k = int(np.count_nonzero(hit))
-            inner = int(np.count_nonzero(inside))
-            if k > inner and (k >= max(RAIL_MIN, RAIL_SHARE * n) or (k >= CONVERTER_MIN and _converter_limit(v))):
-                at |= hit
+        col = X[j]
+        for v, k, end in ((float(hi[j]), int(k_hi[j]), "max"), (float(lo[j]), int(k_lo[j]), "min")):
+            if k < CONVERTER_MIN or (k < max(RAIL_MIN, RAIL_SHARE * n) and not _converter_limit(v)):
+                continue
+            inside = (col < v) & (col >= v - RAIL_BAND * span) if end == "max" else (col > v) & (col <= v + RAIL_BAND * span)
+            if k > int(np.count_nonzero(inside)):
+                at |= col == v
                 found.append(Rail(AXIS_NAMES[j], v, end, k))
     return at, tuple(found)
 
@@ -91,6 +92,8 @@ def repeated_runs(x: np.ndarray) -> tuple[np.ndarray, dict | None]:
         return keep, None
     new = np.ones(n, dtype=bool)
     new[1:] = np.any(x[1:] != x[:-1], axis=1)
+    if new.all():  # no repeat at all (most recordings of a noisy sensor)
+        return keep, None
     starts = np.flatnonzero(new)
     lengths = np.diff(np.append(starts, n))
     typical = int(np.median(lengths))

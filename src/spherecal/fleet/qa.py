@@ -249,7 +249,8 @@ def fleet_qa(rows: list[dict], previous: list[dict] | None = None, *, threshold:
     for r in rows:
         for name in r.get("reasons") or []:
             reasons[name] = reasons.get(name, 0) + 1
-    return {"reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),"thresholds": {"robust_z": threshold, "min_group": MIN_GROUP, "max_residual_percent": max_residual,
+    return {"reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
+            "thresholds": {"robust_z": threshold, "min_group": MIN_GROUP, "max_residual_percent": max_residual,
                            "min_coverage_percent": min_coverage, "max_offset_drift_percent": max_offset_drift,
                            "max_heading_drift_deg": max_heading_drift},
             "counts": counts, "groups": group_info, "flags": flags, "drift": drifts,

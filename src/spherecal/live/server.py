@@ -139,11 +139,23 @@ def parse_protocol_line(line: str):
     return f[1], np.array(v[:3]), np.array(v[3:12]).reshape(3, 3), v[12]
 
 
-def _fit_payload(d) -> dict:
+def _keep_since(d, segments) -> float | None:
+    """The arrival time of the first reading of the last stationary stretch: what to keep of a session
+    whose sensor changed (None when that is the first reading)."""
+    if not segments or not 0 < segments[-1][0] < d.n:
+        return None
+    return float(d.t[segments[-1][0]])
+
+
+def _fit_payload(d, t0: float = 0.0) -> dict:
     out = {"n": int(d.n), "fit_n": int(d.fit_n), "final": bool(d.fit_final), "error": d.fit_error,
-           "fit_kind": d.fit_kind}
+           "fit_kind": d.fit_kind, "t0": t0}
     cal = d.cal
     if cal is None:
+        if d.fit_changes:  # a refusal for a change: what and when, and what to keep
+            out.update(changes=[dict(c.to_dict(), text=c.describe()) for c in d.fit_changes],
+                       keep_since=_keep_since(d, d.fit_segments))
+            return json.loads(strict_json(out, default=float))
         return out
     q = cal.quality
     out.update({
@@ -157,7 +169,8 @@ def _fit_payload(d) -> dict:
             "outliers": q.n_outliers, "warnings": list(q.warnings), "advice": q.advice,
             "held": list(q.held), "short_term_noise": q.short_term_noise_percent,
             "model_error": q.model_error_percent,
-            "changes": [dict(c.to_dict(), text=c.describe()) for c in q.changes]},
+            "changes": [dict(c.to_dict(), text=c.describe()) for c in q.changes],
+            "keep_since": _keep_since(d, q.segments) if q.changes else None},
     })
     return json.loads(strict_json(out, default=float))
 
@@ -264,7 +277,7 @@ class LiveServer:
     def _state(self) -> dict:
         s = self.session
         with s.lock:
-            sensors = {name: _fit_payload(d) for name, d in s.sensors.items()}
+            sensors = {name: _fit_payload(d, s.t0) for name, d in s.sensors.items()}
             return {"sensors": sensors, "paused": s.paused, "counts": dict(s.counts), "source": self.source.describe(),
                     "source_state": s.source_state, "source_done": s.source_done, "version": s.version,
                     "can_send": bool(getattr(self.source, "can_send", False)), "folder": str(s.folder) if s.folder else None}
@@ -450,7 +463,7 @@ class LiveServer:
                         entry = {"points": pts, "first_id": first, "last_id": last, "n": int(d.n)}
                         fv = (d.fit_n, d.fit_final, id(d.cal))
                         if c["reset"] or c["fitv"].get(name) != fv:
-                            entry["fit"] = _fit_payload(d)
+                            entry["fit"] = _fit_payload(d, self.session.t0)
                             c["fitv"][name] = fv
                         msg["sensors"][name] = entry
                 c["reset"] = False
@@ -464,20 +477,21 @@ class LiveServer:
         :data:`MAX_REFIT_PAUSE` seconds: the fits run in a worker process (:mod:`spherecal.live.worker`)
         waited on from a thread, and must leave the machine free to move readings to the page. The
         end of the source ends the wait at once: the final fit of every reading starts then."""
-        final_done = False
+        final_done = None  # the session's version whose final fit is done (readings kept, dropped: again)
         pause = self.refit_every
         while True:
             waited = 0.0
-            while waited < pause and not (self.session.source_done and not final_done):
+            while waited < pause and not (self.session.source_done and final_done != self.session.version):
                 await asyncio.sleep(min(0.25, pause - waited))
                 waited += 0.25
             done = self.session.source_done
-            if done and final_done:
+            version = self.session.version
+            if done and final_done == version:
                 continue
             t0 = time.perf_counter()
             retry = await asyncio.to_thread(self.session.refit, done)
             pause = max(self.refit_every, min(3.0 * (time.perf_counter() - t0), MAX_REFIT_PAUSE))
-            final_done = done and not retry  # a final fit lost with its process is tried again
+            final_done = version if done and not retry else None  # a final fit lost with its process: again
 
     async def start(self) -> str:
         """Bind, start the push, refit and source tasks; returns the page's address with its token."""

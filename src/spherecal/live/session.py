@@ -42,6 +42,8 @@ class SensorData:
     cal: Calibration | None = None
     fit_n: int = 0  # readings the current calibration was fitted on
     fit_error: str | None = None
+    fit_changes: tuple = ()  # of a refused fit: the changes found, and the stationary stretches
+    fit_segments: tuple = ()
     fit_final: bool = False
     fit_kind: str = ""  # which fit the calibration is: the full fit of every reading, or a preview
     fit_seconds: float = 0.0
@@ -175,14 +177,14 @@ class LiveSession:
                 t = d.t[:d.n].copy()
                 if len(x) == d.fit_n and (d.fit_final or not final):
                     continue
-            kw = dict(self.fit_kwargs, time=t)  # arrival times: a change is timed by the clock
+            kw = dict(self.fit_kwargs, time=t - self.t0)  # seconds since the session started: a change is timed
             full = final or len(x) <= FULL_PREVIEW_READINGS
             if not final:
                 kw.setdefault("checks", False)  # a preview shows progress; the refusal reasons become warnings
             if not full:  # a long session: a preview on a well-spread subsample (seconds matter here)
                 kw.setdefault("max_refine", PREVIEW_REFINE)
                 kw.setdefault("cv_folds", 0)
-            spent, gave_up = 0.0, False
+            spent, gave_up, refused = 0.0, False, ((), ())
             try:
                 check_readings(x, f"the {name} readings")
                 t0 = time.perf_counter()
@@ -206,6 +208,7 @@ class LiveSession:
                         gave_up = True
             except SpherecalError as exc:
                 cal, err = None, str(exc)
+                refused = (tuple(getattr(exc, "changes", ())), tuple(getattr(exc, "segments", ())))
             except Exception as exc:  # never let one bad fit stop the refit loop of a live session
                 cal, err = None, f"the fit failed unexpectedly ({type(exc).__name__}: {exc}); this is a bug in spherecal"
             with self.lock:
@@ -213,6 +216,7 @@ class LiveSession:
                 if d is None:
                     continue
                 d.cal, d.fit_error, d.fit_n, d.fit_final = cal, err, len(x), final
+                d.fit_changes, d.fit_segments = refused
                 if not gave_up:
                     d.lost = 0
                 # which fit the calibration is; no calibration, no fit to name (the error says why)
