@@ -130,17 +130,21 @@ def run_kinds(seeds: int) -> dict:
 
 
 def run_sweeps(seeds: int) -> dict:
+    """{kind: {size: {"detected": share refused as changed, "right": share right (detected, or fitted
+    right as :func:`judge` says)}}}."""
     out = {}
     for kind, sizes in SWEEPS.items():
         out[kind] = {}
         for size in sizes:
-            hit = 0
+            hit = right = 0
             for seed in range(seeds):
                 base = base_recording({}, seed)
-                res = fit_outcome(with_change(base, kind, size if kind != "gain" else size, seed=seed,
+                clean = fit_outcome(base)
+                res = fit_outcome(with_change(base, kind, size, seed=seed,
                                               **({"rate": 0.33} if kind == "switching" else {})))
                 hit += res["outcome"] == "refused" and "changed" in res["reasons"]
-            out[kind][str(size)] = hit / seeds
+                right += judge(res, clean.get("rms", np.nan), "changed")[0]
+            out[kind][str(size)] = {"detected": hit / seeds, "right": right / seeds}
         print(f"sweep {kind}: {out[kind]}", file=sys.stderr)
     return out
 
@@ -194,6 +198,25 @@ def run_real() -> list:
         except SpherecalError as exc:
             row.update(error=str(exc)[:200])
         rows.append(row)
+    log = common.SHARED / "ardupilot_log171" / "log171.bin"
+    if log.exists():  # a flight log's compasses, undone to raw as spherecal fit does (io.logs)
+        from spherecal.io import logs
+
+        contents = logs.load(log, "dataflash")
+        for k, label in ((0, "ArduPilot log171, MAG (external compass)"), (1, "ArduPilot log171, MAG2 (internal)")):
+            series = contents.series[("magnetometer", k)]
+            cal = spherecal.fit(series.for_fit(), time=series.time, checks=False, sensor="magnetometer")
+            q = cal.quality
+            row = {"recording": label, "changes": [c.describe() for c in q.changes], "noise": q.short_term_noise_percent,
+                   "model_error": q.model_error_percent, "residual": q.residual_rms_percent,
+                   "ordered": q.readings_ordered}
+            if contents.current is not None and q.changes:  # the battery current in each part
+                cur = np.interp(series.time, contents.current[0], contents.current[1])
+                part = np.zeros(len(series.time), dtype=int)
+                for a, b, p in q.segments:
+                    part[a:b] = p
+                row["current_by_part_A"] = {int(p): float(cur[part == p].mean()) for p in np.unique(part)}
+            rows.append(row)
     return rows
 
 
@@ -226,19 +249,22 @@ def print_tables(res: dict) -> None:
         print(f"| {name} | {k['expected']} | {k['right']}/{k['n']} | "
               + "; ".join(f"{v} x {key}" for key, v in outcomes.items()) + " |")
     print()
-    print("| change | " + " | ".join("size" for _ in range(1)) + " detected (share of seeds) | smallest detected in >= 90 % |")
-    print("|---|---|---|")
+    print("| change | refused as changed (share of seeds), by size | right (refused, or fitted within its "
+          "predicted error) | smallest detected in >= 90 % |")
+    print("|---|---|---|---|")
     for kind, row in res["sweeps"].items():
-        small = [float(s) for s, v in row.items() if v >= 0.9]
-        print(f"| {kind} | " + ", ".join(f"{100 * float(s):g} %: {v:.0%}" for s, v in row.items())
-              + f" | {100 * min(small):g} % |" if small else " | none |")
+        small = [float(s) for s, v in row.items() if v["detected"] >= 0.9]
+        print(f"| {kind} | " + ", ".join(f"{100 * float(s):g} %: {v['detected']:.0%}" for s, v in row.items())
+              + " | " + ", ".join(f"{100 * float(s):g} %: {v['right']:.0%}" for s, v in row.items())
+              + (f" | {100 * min(small):g} % |" if small else " | none |"))
     c = res["clean"]
     print(f"\nfalse alarms on clean recordings: {len(c['alarms'])} of {c['seeds']} in time order, "
           f"{len(c['alarms_random_order'])} of {c['seeds']} in random order")
     for r in res["real"]:
         print(f"real: {r['recording']}: " + ("missing" if r.get("missing") else
               r.get("error") or f"{len(r['changes'])} changes, noise {r['noise']:.3g} %, model error "
-              f"{r['model_error']:.3g} %, residual {r['residual']:.3g} %"))
+              f"{r['model_error']:.3g} %, residual {r['residual']:.3g} %"
+              + (f"; mean current by part {r['current_by_part_A']}" if r.get("current_by_part_A") else "")))
     print(f"\n({res['seconds']:.0f} s)")
 
 

@@ -338,7 +338,8 @@ def test_a_changed_recording_is_refused_with_its_reason_and_changes(client, tmp_
     from spherecal.simulate_hand import simulate_hand, with_change
 
     d = tmp_path / "line"
-    for name, rec in (("calm", simulate_hand(2000, seed=1)), ("remounted", with_change(simulate_hand(2000, seed=2), "jump", 0.1))):
+    recs = {"calm": simulate_hand(2000, seed=1), "remounted": with_change(simulate_hand(2000, seed=2), "jump", 0.1)}
+    for name, rec in recs.items():
         (d / name).mkdir(parents=True)
         np.savetxt(d / name / "s1.csv", np.column_stack([rec.time, rec.raw]), delimiter=",", header="t_s,x,y,z",
                    comments="", fmt="%.9g")

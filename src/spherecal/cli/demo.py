@@ -216,12 +216,14 @@ def run(args: argparse.Namespace) -> int:
 What the numbers mean
   residual    RMS of |calibrated| - field over the readings, in % of the field; 'before' is |raw| - field
               (the uncorrected readings: the cloud sits far off zero).
-  noise       lying still for the first {rec.init_time() or 0:g} s, the module scatters {np.std(still) * 100:.1f} % of the field:
-              the {_pc(full.quality.residual_rms_percent)} left in case 1 is that noise, which no calibration removes.
-  predicted   how far |calibrated| can be off anywhere on the sphere, from the fit's own uncertainty: what
-              spherecal promises, and it says when it cannot promise much (cases 3 and 4).
+  noise       consecutive readings scatter by {_pc(full.quality.short_term_noise_percent)} of the field and, lying still for the first
+              {rec.init_time() or 0:g} s, the module wanders by {np.std(still) * 100:.1f} %: the {_pc(full.quality.residual_rms_percent)} left in case 1 is that noise and
+              wander, which no calibration removes.
+  predicted   how far |calibrated| can be off anywhere on the sphere: the fit's own uncertainty and what the
+              noise of consecutive readings does not explain (here {_pc(full.quality.model_error_percent)} of wander, quality.model_error_percent):
+              what spherecal promises, and it says when it cannot promise much (cases 3 and 4).
   actual      measured on 4000 directions over the whole sphere against spherecal's fit of the whole
-              recording (the reference, case 1): an honest fit's actual error is near its predicted one.
+              recording (the reference, case 1): an honest fit's actual error stays within its predicted one.
   outliers    readings set aside before the fit and counted: at the limit of an axis (quality.saturated_rows)
               or far from the ellipsoid a high-breakdown screen finds (quality.outliers).
   verdict     spherecal's refusal rules applied to each method's numbers; the baseline has no checks and

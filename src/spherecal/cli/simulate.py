@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..simulate import BOARD, COVERAGES, PRESETS, VEHICLE_MOTIONS
+from ..simulate_hand import CHANGES
 from . import common
 from .common import Subparsers, in_range, non_negative, positive, whole
 
@@ -60,6 +61,12 @@ def add_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     p.add_argument("--vehicle", choices=tuple(VEHICLE_MOTIONS),
                    help="a vehicle's log instead of a cloud: magnetometer (field 50) and gyroscope (rad/s) at 100 Hz "
                         "with a time column (t_s,mx,my,mz,gx,gy,gz); -n is then the number of seconds (default 120)")
+    p.add_argument("--hand", action="store_true",
+                   help="a device turned by hand at 50 Hz instead of a cloud (t_s,x,y,z in time order; "
+                        "spherecal.simulate_hand): -n readings, --cap-angle 180 covers the whole sphere")
+    p.add_argument("--change", metavar="KIND[:SIZE]",
+                   help="with --hand, the sensor changes while it is recorded: " + ", ".join(CHANGES)
+                        + " (SIZE in units of the field, or a share of readings for clip; default 0.1), e.g. jump:0.1")
     p.add_argument("--seed", type=whole(0), default=0, help="random seed (default 0)")
     p.add_argument("-o", "--output", required=True, help="output CSV of raw readings")
     p.add_argument("--truth", help="write the true calibration (JSON)")
@@ -95,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
         return run_board(args)
     if args.vehicle:
         return _vehicle(args)
+    if args.hand or args.change:
+        return _hand(args)
     sim = simulate(
         1000 if args.n is None else args.n, field=args.field, offset=common.floats(args.offset, 3, "offset"),
         scale=common.floats(args.scale, 3, "scale"), cross=common.floats(args.cross, 3, "cross"),
@@ -113,6 +122,47 @@ def run(args: argparse.Namespace) -> int:
     if args.truth:
         sim.truth.save(args.truth)
     _say(args, f"wrote {len(sim.raw)} readings to {args.output}" + (f" and the truth to {args.truth}" if args.truth else ""))
+    return 0
+
+
+def _hand(args: argparse.Namespace) -> int:
+    """``--hand`` (and ``--change``): a device turned by hand (:func:`spherecal.simulate_hand.simulate_hand`)."""
+    from ..simulate_hand import simulate_hand, with_change
+
+    if not args.hand:
+        raise InputError("--change: a change happens along a recording in time; give --hand as well")
+    for name, (flag, default) in _CLOUD_OPTIONS.items():
+        if name in ("coverage", "outliers", "tilt", "band_angle") and getattr(args, name) != default:
+            raise InputError(f"{flag}: not an option of --hand (the trajectory covers --cap-angle around +Z)")
+    cap = args.cap_angle if args.cap_angle != 60.0 else 180.0  # --hand covers the whole sphere unless told
+    rec = simulate_hand(3000 if args.n is None else args.n, field=args.field,
+                        offset=common.floats(args.offset, 3, "offset"), scale=common.floats(args.scale, 3, "scale"),
+                        cross=common.floats(args.cross, 3, "cross"),
+                        misalignment=common.floats(args.misalignment, 3, "misalignment"), noise=args.noise,
+                        cap_angle=cap, counts_per_unit=args.counts_per_unit, seed=args.seed)
+    if args.change:
+        kind, _, size = args.change.partition(":")
+        if kind not in CHANGES:
+            raise InputError(f"--change: expected one of {', '.join(CHANGES)}, found {kind!r}")
+        try:
+            value = float(size) if size else 0.1
+        except ValueError:
+            raise InputError(f"--change: expected KIND:SIZE with a number, found {args.change!r}") from None
+        if not np.isfinite(value) or (kind == "clip" and not 0 < value < 1):
+            raise InputError(f"--change: expected a finite size{' between 0 and 1 for clip' if kind == 'clip' else ''}, "
+                             f"found {args.change!r}")
+        rec = with_change(rec, kind, value, seed=args.seed)
+    if not np.all(np.isfinite(rec.raw)):
+        raise InputError("simulate: the options give readings that are not finite numbers; use smaller values")
+    fmt = "%d" if args.counts_per_unit else "%.9g"
+    with common.output(args.output) as out:
+        out.write("t_s,x,y,z\n")
+        np.savetxt(out, np.column_stack([rec.time, rec.raw]), delimiter=",", fmt=["%.3f", fmt, fmt, fmt])
+    if args.truth:
+        rec.truth.save(args.truth)
+    _say(args, f"wrote {len(rec.raw)} readings at {rec.settings['fs']:g} Hz to {args.output}"
+         + (f" (the sensor changes: {args.change})" if args.change else "")
+         + (f" and the truth to {args.truth}" if args.truth else ""))
     return 0
 
 

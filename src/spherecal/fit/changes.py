@@ -36,9 +36,11 @@ Order and short-term noise
     .. math:: \sigma_s = 1.4826\,\operatorname{med}\lvert\Delta^3 e_i\rvert/\sqrt{20}. \qquad (2)
 
     The residual's RMS :math:`\sigma_r` over the fitted readings includes what the model does not
-    explain; the **model error** is :math:`m = \sqrt{\max(\sigma_r^2 - (1.15\,\sigma_s)^2, 0)}` (a
-    residual up to 1.15 times the short-term noise is noise: the estimate (2) scatters by about
-    10 % on 150 readings). The estimator adds it to the predicted errors. When the readings are no
+    explain; the **model error** is :math:`m = \sqrt{\max(\sigma_r^2 - (\kappa\sigma_s)^2, 0)}` with
+    :math:`\kappa = 1 + 3 \times 1.4/\sqrt n`: on clean recordings (hand trajectories at 10-100 Hz,
+    0.2-4 % noise, 150-10 000 readings) :math:`\sigma_r/\sigma_s` scatters about 1 by
+    :math:`1.2\text{-}2.1/\sqrt n`, so a residual within 3 of those scatters of the short-term noise is
+    noise. The estimator adds :math:`m` to the predicted errors. When the readings are no
     trajectory (in random order, or a sparse sample of a streamed file) the residual stands in for
     :math:`\sigma_s` and there is no model error.
 
@@ -105,7 +107,8 @@ Switching states
 
 References: G. C. Chow, Econometrica 28 (1960) 591; J. Bai & P. Perron, Econometrica 66 (1998) 47;
 T. J. Vogelsang, J. Econometrics 88 (1999) 283; B. Eichinger & C. Kirch, Bernoulli 24 (2018) 526;
-J. Bai, Rev. Econ. Stat. 79 (1997) 551; J. Rice, Ann. Statist. 12 (1984) 1215; R. D. De Veaux, Comput. Stat. Data Anal. 8 (1989) 227;
+J. Bai, Rev. Econ. Stat. 79 (1997) 551; J. Rice, Ann. Statist. 12 (1984) 1215;
+R. D. De Veaux, Comput. Stat. Data Anal. 8 (1989) 227;
 A. P. Dempster, N. M. Laird & D. B. Rubin, J. R. Stat. Soc. B 39 (1977) 1.
 """
 
@@ -120,7 +123,7 @@ from .coverage import axis_name
 from .geometric import correlation_time, median
 
 ORDERED_STEP = 0.25  # median step between consecutive readings, in radii, below which they are a trajectory
-MISFIT_RATIO = 1.15  # a residual up to this many times the short-term noise is noise
+NOISE_SCATTER = 1.4  # the ratio residual / short-term noise of a clean recording scatters by this / sqrt(n)
 MIN_SEGMENT = 40  # readings on each side of a change point, at least
 SEGMENT_SHARE = 0.05  # ... and this share of the readings
 SCAN_FACTOR = 30.0  # candidates: the window statistic above this many short-term variances
@@ -532,7 +535,8 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
     ordered = not sparse and len(steps) >= 20 and float(median(steps)) < ORDERED_STEP
     u = (Y / np.maximum(nr, 1e-300)).T  # the calibrated directions, rows
     noise = short_term_noise(ed) if ordered else float("nan")
-    model_error = float(np.sqrt(max(res**2 - (MISFIT_RATIO * noise) ** 2, 0.0))) if ordered else 0.0
+    ratio = 1.0 + 3.0 * NOISE_SCATTER / np.sqrt(len(ed))  # a residual up to this many noise levels is noise
+    model_error = float(np.sqrt(max(res**2 - (ratio * noise) ** 2, 0.0))) if ordered else 0.0
     floor = noise if ordered else res  # the noise of one reading: short-term, or (sparse) the residual
     gate = max(MIN_SIZE, floor)
     changes: list = []
