@@ -212,15 +212,18 @@ def run(args: argparse.Namespace) -> int:
     if notes:
         print("\nwhere to turn next, as spherecal says:")
         print("\n".join(notes))
+    fq = full.quality
+    sn, res, me, wander = (_pc(fq.short_term_noise_percent), _pc(fq.residual_rms_percent), _pc(fq.model_error_percent),
+                           f"{np.std(still) * 100:.1f} %")
     print(f"""
 What the numbers mean
   residual    RMS of |calibrated| - field over the readings, in % of the field; 'before' is |raw| - field
               (the uncorrected readings: the cloud sits far off zero).
-  noise       consecutive readings scatter by {_pc(full.quality.short_term_noise_percent)} of the field and, lying still for the first
-              {rec.init_time() or 0:g} s, the module wanders by {np.std(still) * 100:.1f} %: the {_pc(full.quality.residual_rms_percent)} left in case 1 is that noise and
+  noise       consecutive readings scatter by {sn} of the field and, lying still for the first
+              {rec.init_time() or 0:g} s, the module wanders by {wander}: the {res} left in case 1 is that noise and
               wander, which no calibration removes.
   predicted   how far |calibrated| can be off anywhere on the sphere: the fit's own uncertainty and what the
-              noise of consecutive readings does not explain (here {_pc(full.quality.model_error_percent)} of wander, quality.model_error_percent):
+              noise of consecutive readings does not explain (here {me} of wander, quality.model_error_percent):
               what spherecal promises, and it says when it cannot promise much (cases 3 and 4).
   actual      measured on 4000 directions over the whole sphere against spherecal's fit of the whole
               recording (the reference, case 1): an honest fit's actual error stays within its predicted one.
