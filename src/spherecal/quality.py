@@ -243,9 +243,9 @@ predicted_heading_error_deg, prediction_domain
             kw["empty_regions"] = tuple(
                 EmptyRegion(r["cells"], tuple(r["direction"]), r["around"]) for r in kw["empty_regions"]
             )
-        if kw.get("changes"):
+        if kw.get("changes") is not None:
             kw["changes"] = tuple(Change.from_dict(c) for c in kw["changes"])
-        if kw.get("segments"):
+        if kw.get("segments") is not None:
             kw["segments"] = tuple(tuple(int(v) for v in s) for s in kw["segments"])
         for k, v in list(kw.items()):
             if v is None and k not in ("advice", "readings_ordered"):

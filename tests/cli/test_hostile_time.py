@@ -28,6 +28,17 @@ def work(tmp_path_factory):
     base = simulate_hand(3000, seed=11)
     _timed(w / "clean.csv", base)
     _timed(w / "two.csv", with_change(base, "jump", 0.10))
+    long = with_change(simulate_hand(6000, seed=16), "jump", 0.10)
+    _timed(w / "long.csv", long)
+    _csv(w / "long_notime.csv", long.raw, header="mx,my,mz")
+    nan_t = with_change(base, "jump", 0.10)
+    t = nan_t.time.copy()
+    t[0] = np.nan
+    _csv(w / "two_nantime.csv", np.column_stack([t, nan_t.raw]), header="t_s,mx,my,mz")
+    appended = with_change(base, "jump", 0.10)
+    t2 = appended.time.copy()
+    t2[1500:] -= t2[1500]  # the second session's clock starts again
+    _csv(w / "restart.csv", np.column_stack([t2, appended.raw]), header="t_s,mx,my,mz")
     _timed(w / "three.csv", with_change(base, "jump", 0.07, at=(1 / 3, 2 / 3)))
     _timed(w / "motor.csv", with_change(base, "switching", 0.07, rate=1 / 3))
     _timed(w / "drift.csv", with_change(base, "drift", 0.20))
@@ -110,6 +121,13 @@ def _check_two_parts(w, out, err):
     assert d["changes"][0]["time"] == pytest.approx(30.0, abs=1.0)
 
 
+def _parts_within(out, lo, hi):
+    d = json.loads(out)
+    rows = [r for p in d["parts"] for r in p["rows"]]
+    assert len(d["parts"]) == 2 and min(a for a, _ in rows) == lo and max(b for _, b in rows) == hi
+    assert all(p["calibration"] is not None for p in d["parts"])
+
+
 CASES = [
     Case("two-sessions", "fit {w}/two.csv", 3, r"changed: .*a change at reading 15\d\d \(t = 3\d\.\d\d s\): the offset "
          r"by (9|10)\.\d % of the field", check=_refused_with("--segments auto", "0:15")),
@@ -144,6 +162,15 @@ CASES = [
     Case("range-garbage", "fit {w}/two.csv --range abc", 2, r"--range: expected START:END"),
     Case("range-time-without-time", "fit {w}/shuffled.csv --range 1s:2s", 2, r"no time column"),
     Case("segments-with-stream", "fit {w}/two.csv --segments auto --stream", 2, r"--segments: not with --stream"),
+    Case("segments-within-a-range", "fit {w}/long.csv --segments auto --range 2000:4000 --json", 0, r"^$",
+         check=lambda w, out, err: _parts_within(out, 2000, 4000)),
+    Case("segments-nan-time-is-strict-json", "fit {w}/two_nantime.csv --segments auto --json", 0, r"^$"),
+    Case("range-time-with-fs", "fit {w}/long_notime.csv --fs 50 --range 60s: --json", 0, r"^$"),
+    Case("streamed-change-says-range", "fit {w}/two.csv --stream", 3, r"changed: .*--range START:END, one of 0:1"),
+    Case("streamed-range", "fit {w}/long.csv --stream --range 3100: --json", 0, r"^$"),
+    Case("streamed-range-in-seconds", "fit {w}/long.csv --stream --range 30s:", 2, r"--range: a streamed fit reads no "
+         r"time column"),
+    Case("range-time-going-back", "fit {w}/restart.csv --range 10s:20s", 2, r"--range: the time stamps .* go back"),
 ]
 
 

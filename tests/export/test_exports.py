@@ -63,6 +63,23 @@ def test_c_header_compiled_and_run(mag, tmp_path):
     close(got, cal.apply(raw[:200]), rel=2e-6)  # float arithmetic
 
 
+def test_c_header_of_whole_numbers_compiles(tmp_path):
+    # a sphere model's matrix holds whole numbers: 1f is no C literal, 1.0f is (the literal keeps a point)
+    cal = Calibration.from_offset_matrix([10, -4, 0], np.eye(3), 1.0)
+    text, _ = export(cal, "c", name="whole")
+    assert "{1.0f, 0.0f, 0.0f}" in text and "{10.0f, -4.0f, 0.0f}" in text
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    (tmp_path / "cal.h").write_text(text)
+    (tmp_path / "main.c").write_text('#include "cal.h"\nint main(void){float r[3] = {1, 2, 3}, o[3]; whole_apply(r, o);'
+                                     "return o[0] > 0 ? 0 : 1;}\n")
+    subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Werror", "-o", str(tmp_path / "m"), str(tmp_path / "main.c")],
+                   check=True)
+    back = read_back(text, "c")  # and it reads back as it was
+    assert np.allclose(back.offset, cal.offset) and np.allclose(back.matrix, cal.matrix)
+
+
 def test_arduino_snippet_compiles_as_cpp(mag, tmp_path):
     cal, raw = mag
     text, _ = export(cal, "arduino")

@@ -214,3 +214,33 @@ def test_the_baseline_methods_are_examined_too():
     for method in ("geometric", "algebraic", "li-griffiths"):
         with pytest.raises(InsufficientDataError, match="changed"):
             spherecal.fit(rec.raw, method=method)
+
+
+def test_a_state_the_robust_fit_sets_aside_is_still_a_state():
+    # switching by half the field: the screen keeps one state and sets the other aside (48 %); its
+    # runs, on an ellipsoid of their own, are the second state
+    for seed in range(3):
+        rec = with_change(simulate_hand(3000, seed=seed), "switching", 0.5, seed=seed)
+        c = refusal(rec).changes
+        assert [ch.kind for ch in c] == ["switching"] and c[0].count == pytest.approx(39, abs=4)
+
+
+def test_a_slow_logger_keeps_its_order():
+    # 5 readings a second: no smooth trajectory (the device turns 30 deg between readings), but the
+    # residuals keep their order in time (lag-1 autocorrelation), so a drift is still found
+    rec = with_change(simulate_hand(3000, fs=5, seed=1), "drift", 0.2, seed=1)
+    c = refusal(rec).changes
+    assert c and c[0].kind == "drift"
+    clean = simulate_hand(3000, fs=5, seed=1)
+    assert spherecal.fit(clean.raw, time=clean.time).quality.changes == ()
+
+
+def test_streamed_rows_count_every_row():
+    from spherecal.fit.stream import fit_stream
+
+    rec = with_change(simulate_hand(20000, seed=22), "jump", 0.1, at=(0.6,), seed=22)
+    raw = rec.raw.copy()
+    raw[:5000] = np.nan  # rows a logger left empty: the reported rows are still the file's
+    with pytest.raises(InsufficientDataError) as info:
+        fit_stream(lambda: (raw[i:i + 3000] for i in range(0, 20000, 3000)))
+    assert abs(info.value.changes[0].index - 12000) < 1000

@@ -78,3 +78,15 @@ def test_more_than_a_fifth_at_rails_is_refused():
 def test_the_baseline_keeps_its_readings():
     rec = with_change(simulate_hand(3000, seed=9), "clip", 0.1, axes=1)
     assert spherecal.fit(rec.raw, method="geometric", checks=False).quality.n_saturated == 0
+
+
+def test_coarse_counts_and_quiet_poses_are_no_rails():
+    # a few counts per field: the extreme values repeat because there are few values, not because they
+    # are a rail (the band short of an extreme spans 3 steps of the converter)
+    for cpu in (10, 15, 30):
+        assert rails(simulate_hand(3000, counts_per_unit=cpu, seed=1).raw)[1] == ()
+    # poses held still with less than a count of noise: a pose at the top of an axis does not move on
+    # the other axes, as a clipped turning device does
+    for seed in range(3):
+        s = simulate(1200, coverage="poses", n_poses=12, counts_per_unit=256, noise=0.1 / 256, seed=seed)
+        assert rails(s.raw)[1] == ()

@@ -218,3 +218,27 @@ def test_a_changed_sensor_is_timed_and_the_readings_since_it_kept():
     s.refit(final=True)
     assert d.cal is not None and not d.cal.quality.changes
     assert max(rec.error(d.cal)["rms"][1:]) < 0.002  # the board as it is now (after the change)
+
+
+def test_a_fit_of_readings_dropped_meanwhile_is_not_shown():
+    # the readings are kept since a change while a fit of all of them runs: that fit is of readings
+    # the session no longer holds, so it is not stored; the next refit fits the kept ones
+    from spherecal.simulate_hand import simulate_hand
+
+    rec = simulate_hand(1000, seed=4)
+    holder = {}
+
+    def fitter(x, name, kw):
+        if not holder:
+            holder["kept"] = s.keep_since(name, s.t0 + 10.0)  # during the fit, as a click on the page
+        return spherecal.fit(x, sensor=name, **kw)
+
+    s = LiveSession(sensor="magnetometer", fitter=fitter)
+    s.t0 = 1_700_000_000.0
+    for k, r in enumerate(rec.raw):
+        s.feed_line(",".join(f"{v:.5f}" for v in r), arrival=s.t0 + k / 50)
+    s.refit()
+    d = s.sensors["magnetometer"]
+    assert holder["kept"] == 500 and d.cal is None and d.n == 500
+    s.refit()
+    assert d.cal is not None and d.fit_n == 500

@@ -369,8 +369,8 @@ def check_match(cal: Calibration, raw: np.ndarray, where: str, force: bool, refu
     """
     m = cal.match(raw, f"the readings of {where}")
     if m.problem and refuse and not force:
-        raise CalibrationMismatch(f"{m.problem} Fit these readings instead (spherecal fit), or give --force to "
-                                  "write the result anyway")
+        raise CalibrationMismatch(f"{m.problem.rstrip('.')}. Fit these readings instead (spherecal fit), or give "
+                                  "--force to write the result anyway")
     if m.problem:
         print(f"warning: {m.problem}" + (" (written anyway: --force)" if refuse else ""), file=sys.stderr)
     if m.warning:

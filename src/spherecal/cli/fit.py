@@ -161,8 +161,9 @@ def run_segments(args: argparse.Namespace) -> int:
         return fit_readings(part, settings, source=source, rows=base[rows])
 
     t = rec.seconds()
-    result = segments_by(fit_rows, len(rec.xyz), t)
-    result = type(result)(result.changes, tuple(_renumbered(p, base) for p in result.parts))
+    if t is None and args.fs:
+        t = base / float(args.fs)
+    result = segments_by(fit_rows, len(rec.xyz), t, rows=base)
     fitted = [p for p in result.parts if p.calibration is not None]
     if not fitted:
         raise InsufficientDataError("samples: no part of the recording supports a calibration: " + "; ".join(
@@ -191,13 +192,6 @@ def run_segments(args: argparse.Namespace) -> int:
     if notes:
         print("\n" + "\n".join(notes))
     return 0
-
-
-def _renumbered(p, base):
-    """A part whose stretches are numbered as the file's rows (``base``: the file row of each reading)."""
-    from dataclasses import replace
-
-    return replace(p, stretches=tuple((int(base[a]), int(base[b - 1]) + 1) for a, b in p.stretches))
 
 
 def _rows_text(stretches) -> str:

@@ -198,6 +198,7 @@ def fit_with_gyro(args: argparse.Namespace, rec: Recording, sensor: str | None, 
         decided["field"], decided["calibrated_units"], extra["field_model"] = field_for(units, args.location, args.date)
     cov = covariate_columns(args, rec) if getattr(args, "covariates", None) else None
     return fit_gyro(rec.xyz, gyro, t, options.fit_options(args, **decided), gyro_time=gyro_time,
+                    rows=getattr(args, "part_rows", None),
                     gyro_units=args.gyro_units, window=args.gyro_window, estimate_delay=args.gyro_delay,
                     covariates=cov, metadata={**source, "gyroscope": gsrc, **extra,
                                               **({"covariate_columns": list(cov)} if cov else {})})
@@ -235,10 +236,11 @@ def fit_with_covariates(args: argparse.Namespace, rec: Recording, sensor: str | 
 
     cov = covariate_columns(args, rec)
     decided = dict(sensor=sensor, field=args.field, units=units)
+    rows = getattr(args, "part_rows", None)
     t = rec.seconds()
     if t is None and args.fs:
-        t = np.arange(len(rec.xyz)) / args.fs
-    return fit_covariates(rec.xyz, cov, options.fit_options(args, **decided), time=t,
+        t = (np.arange(len(rec.xyz)) if rows is None else rows) / args.fs
+    return fit_covariates(rec.xyz, cov, options.fit_options(args, **decided), time=t, rows=rows,
                           metadata={**source, "covariate_columns": list(cov)})
 
 
@@ -288,7 +290,7 @@ def covariate_columns(args: argparse.Namespace, rec: Recording) -> dict:
 def _times(rec: Recording, fs: float | None, where: str) -> np.ndarray:
     """The readings' time stamps in seconds: the file's time column, else ``--fs``."""
     if rec.time is not None:
-        return np.asarray(rec.time, dtype=float)
+        return rec.seconds()
     if fs:
         return np.arange(len(rec.xyz)) / fs
     raise InputError(f"{where}: no time column; a gyro-aided fit needs the time of each reading: give the sampling "

@@ -16,12 +16,27 @@ def _ident(name: str) -> str:
     return n if not n[0].isdigit() else "_" + n
 
 
+def c_float(v: float) -> str:
+    """A C float literal: ``1`` would be an int and ``1f`` no literal at all, so the digits always
+    hold a point or an exponent (``1.0f``, ``1.5e-05f``).
+
+    Examples
+    --------
+    >>> c_float(1.0), c_float(-0.25), c_float(1.5e-05)
+    ('1.0f', '-0.25f', '1.5e-05f')
+    """
+    t = num(v)
+    if not any(c in t for c in ".eEn"):  # (inf and nan cannot reach here: a Calibration is finite)
+        t += ".0"
+    return t + "f"
+
+
 def _arrays(cal, prefix, const="static const float"):
-    off = ", ".join(num(x) + "f" for x in cal.offset)
-    rows = ",\n    ".join("{" + ", ".join(num(x) + "f" for x in r) + "}" for r in cal.matrix)
+    off = ", ".join(c_float(x) for x in cal.offset)
+    rows = ",\n    ".join("{" + ", ".join(c_float(x) for x in r) + "}" for r in cal.matrix)
     return [f"{const} {prefix}_offset[3] = {{{off}}};",
             f"{const} {prefix}_matrix[3][3] = {{\n    {rows}\n}};",
-            f"{const} {prefix}_field = {num(cal.field)}f;"]
+            f"{const} {prefix}_field = {c_float(cal.field)};"]
 
 
 def write_c(cal: Calibration, name: str = "spherecal", **_):

@@ -33,16 +33,20 @@ Order and short-term noise
     first difference): for white noise of standard deviation :math:`\sigma`,
     :math:`\operatorname{var}\Delta^3e = 20\sigma^2`, and
 
-    .. math:: \sigma_s = 1.4826\,\operatorname{med}\lvert\Delta^3 e_i\rvert/\sqrt{20}. \qquad (2)
+    .. math:: \sigma_s = \max(1.4826\,\operatorname{med}\lvert\Delta^3 e_i\rvert/\sqrt{20},\ 0.1\,\%). \qquad (2)
+
+    (the floor: quantised readings of a still device can have no third difference at all).
 
     The residual's RMS :math:`\sigma_r` over the fitted readings includes what the model does not
     explain; the **model error** is :math:`m = \sqrt{\max(\sigma_r^2 - (\kappa\sigma_s)^2, 0)}` with
     :math:`\kappa = 1 + 3 \times 1.4/\sqrt n`: on clean recordings (hand trajectories at 10-100 Hz,
     0.2-4 % noise, 150-10 000 readings) :math:`\sigma_r/\sigma_s` scatters about 1 by
     :math:`1.2\text{-}2.1/\sqrt n`, so a residual within 3 of those scatters of the short-term noise is
-    noise. The estimator adds :math:`m` to the predicted errors. When the readings are no
-    trajectory (in random order, or a sparse sample of a streamed file) the residual stands in for
-    :math:`\sigma_s` and there is no model error.
+    noise. The estimator adds :math:`m` to the predicted errors. When the readings are no trajectory
+    (in random order, a logger at a few Hz, or a sparse sample of a streamed file) the residual stands
+    in for :math:`\sigma_s` and there is no model error; the tests of time below still run when the
+    residuals' lag-1 autocorrelation exceeds :math:`4/\sqrt n` (in random order it is 0 within
+    :math:`1/\sqrt n`): their order is time.
 
 Stretches the fit set aside
     A part of the recording far enough from the rest (sessions far apart, a remount) is set aside
@@ -123,6 +127,7 @@ from .coverage import axis_name
 from .geometric import correlation_time, median
 
 ORDERED_STEP = 0.25  # median step between consecutive readings, in radii, below which they are a trajectory
+NOISE_FLOOR = 0.001  # relative: quantised readings of a still device can have no third difference at all
 NOISE_SCATTER = 1.4  # the ratio residual / short-term noise of a clean recording scatters by this / sqrt(n)
 MIN_SEGMENT = 40  # readings on each side of a change point, at least
 SEGMENT_SHARE = 0.05  # ... and this share of the readings
@@ -134,6 +139,7 @@ DWELL = 3.0  # a direction cell visited more than this many times as often as th
 MIX_LR, MIX_SEPARATION, MIX_SHARE, MIX_MOMENTS = 60.0, 4.0, 0.05, 4.0
 MIN_MIXTURE = 100  # readings, below which no mixture is fitted
 ASIDE_SHARE = 0.01  # readings set aside by the fit, above which a stationary-looking residual is examined
+RUN_MIN = 10  # readings set aside in a row that make a run (a random outlier share p gives runs of 1 / (1 - p))
 
 
 @dataclass(frozen=True)
@@ -475,6 +481,17 @@ def dwell_weights(u: np.ndarray) -> np.ndarray:
     return np.minimum(1.0, typical / counts[cells])
 
 
+def _autocorrelated(e) -> bool:
+    """The residuals' lag-1 autocorrelation is above 4 / sqrt(n): the readings, in no smooth trajectory,
+    still hold an order in time (a logger at a few Hz; in random order it is 0 within 1 / sqrt(n))."""
+    n = len(e)
+    if n < MIN_MIXTURE:
+        return False
+    d = e - e.mean()
+    v = float(d @ d)
+    return v > 0 and float(d[1:] @ d[:-1]) / v > 4.0 / np.sqrt(n)
+
+
 def _moments_suspect(e) -> bool:
     """Skewness or kurtosis 4 standard errors from a normal distribution's (readings in no order)."""
     n = len(e)
@@ -533,8 +550,10 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
     dY = np.diff(Y if every_distinct else Y[:, distinct], axis=1)
     steps = np.sqrt(dY[0] * dY[0] + dY[1] * dY[1] + dY[2] * dY[2])
     ordered = not sparse and len(steps) >= 20 and float(median(steps)) < ORDERED_STEP
+    if not ordered and not sparse and _autocorrelated(ed):
+        sparse = True  # no trajectory (a slow logger, a fast turn), but the residuals hold their order
     u = (Y / np.maximum(nr, 1e-300)).T  # the calibrated directions, rows
-    noise = short_term_noise(ed) if ordered else float("nan")
+    noise = max(short_term_noise(ed), NOISE_FLOOR) if ordered else float("nan")
     ratio = 1.0 + 3.0 * NOISE_SCATTER / np.sqrt(len(ed))  # a residual up to this many noise levels is noise
     model_error = float(np.sqrt(max(res**2 - (ratio * noise) ** 2, 0.0))) if ordered else 0.0
     floor = noise if ordered else res  # the noise of one reading: short-term, or (sparse) the residual
@@ -545,6 +564,10 @@ def examine(raw, offset, matrix, field, *, rows=None, time=None, fitted=None, sp
     stretches, stretch_segments = [], segments
     if ordered and aside >= ASIDE_SHARE:  # stretches of readings the fit set aside: another ellipsoid
         stretches, stretch_segments = _aside_stretches(e, fitted, rows, time, segments)
+        if not stretches:  # ... or runs of them, alternating with the fitted ones: a second state
+            change, runs = _aside_runs(x, e, fitted, rows, time, noise)
+            if change is not None:
+                return TimeCheck(ordered, noise, res, model_error, (change,), runs, checked=True)
     if (ordered and (model_error > 0 or aside >= ASIDE_SHARE)) or sparse:
         e = e - smooth_part(u, e, fd)  # what a function of the direction explains is no change in time
         keep = distinct & (fitted | (np.abs(e) < 0.5))
@@ -632,6 +655,60 @@ def _rate_splits(a: np.ndarray, m: int) -> list:
             out.append(int(t[j]))
             stack += [(lo, int(t[j])), (int(t[j]), hi)]
     return sorted(out)
+
+
+def _aside_runs(x, e, fitted, rows, time, floor):
+    """The readings set aside in runs (each at least :data:`RUN_MIN` long, together 5 % of the readings
+    and 50), when they lie on one ellipsoid of their own (an algebraic fit of them leaves at most
+    3 x the noise floor, and 2 %): a second state of the sensor too far from the fitted one for the
+    robust fit to keep (a motor's field far larger than the noise, switched on and off). Returns the
+    Change and the segments (parts 0 and 1 alternating), or (None, None)."""
+    from . import algebraic
+
+    n = len(e)
+    a = ~fitted
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], a.astype(np.int8), [0]])))
+    runs: list = []
+    for lo, hi in zip(edges[::2], edges[1::2]):  # runs apart by fewer fitted readings than RUN_MIN are one
+        if runs and lo - runs[-1][1] < RUN_MIN:
+            runs[-1] = (runs[-1][0], int(hi))
+        else:
+            runs.append((int(lo), int(hi)))
+    runs = [(lo, hi) for lo, hi in runs if hi - lo >= RUN_MIN]
+    inside = sum(int(np.count_nonzero(a[lo:hi])) for lo, hi in runs)
+    if not runs or inside < max(50, SEGMENT_SHARE * n) or inside < 0.5 * np.count_nonzero(a):
+        return None, None
+    other = np.concatenate([x[lo:hi][a[lo:hi]] for lo, hi in runs])
+    c = other.mean(axis=0)
+    s = float(np.sqrt(np.mean(np.sum((other - c) ** 2, axis=1))))
+    if not s > 0:
+        return None, None
+    X = ((other - c) / s).T
+    ell = algebraic.li_griffiths(algebraic.moment_sum(X) / X.shape[1])
+    if ell is None:
+        return None, None
+    centre, A = ell
+    d = X.T - centre
+    r = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", d, A, d), 0.0)) - 1.0
+    if not float(np.sqrt(np.mean(r * r))) <= max(3 * floor, MIN_SIZE + 0.005):
+        return None, None
+    size = float(np.sqrt(np.mean(np.minimum(np.concatenate([e[lo:hi][a[lo:hi]] for lo, hi in runs]) ** 2, 1.0))))
+    i, ti = _at(runs[0][0], rows, time)
+    last = runs[-1]
+    j, tj = (_at(last[1], rows, time) if last[1] < n else _at(last[0], rows, time))
+    count = 2 * len(runs) - (runs[0][0] == 0) - (last[1] == n)
+    kind = "switching" if len(runs) >= 2 else "ellipsoid"
+    change = Change(kind, i, ti, 100 * size, end_index=j, end_time=tj, count=int(count) if kind == "switching"
+                    else int(inside))
+    out, pos = [], 0
+    for lo, hi in runs:
+        if lo > pos:
+            out.append((int(rows[pos]), int(rows[lo]), 0))
+        out.append((int(rows[lo]), int(rows[hi]) if hi < n else int(rows[-1]) + 1, 1))
+        pos = hi
+    if pos < n:
+        out.append((int(rows[pos]), int(rows[-1]) + 1, 0))
+    return change, tuple(out)
 
 
 def _aside_stretches(e, fitted, rows, time, segments):

@@ -219,8 +219,11 @@ def changed_reason(q) -> str:
     todo = []
     if kinds & set(STEP_KINDS):
         parts = ", ".join(f"{a}:{b}" for a, b, *_ in q.segments[:4]) + (", ..." if len(q.segments) > 4 else "")
-        todo.append("fit each part on its own (spherecal fit --segments auto fits every stationary part; --range "
-                    f"START:END one of them: {parts})")
+        if q.basis.startswith("streamed"):  # a streamed fit's parts: by reading numbers
+            todo.append(f"fit each part on its own (spherecal fit --range START:END, one of {parts})")
+        else:
+            todo.append("fit each part on its own (spherecal fit --segments auto fits every stationary part; "
+                        f"--range START:END one of them: {parts})")
         if any(c.kind != "offset" and np.isfinite(c.gain_percent) and abs(c.gain_percent) >= 5 for c in ch):
             todo.append("a gain that jumps is a range or gain setting changed during the recording: keep one setting")
     if "drift" in kinds:

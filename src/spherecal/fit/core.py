@@ -158,6 +158,16 @@ def fit_prepared(prep: Prepared, options: FitOptions | None = None, *, start: Ca
     return judge(cal, opts.nominal_gain, opts.checks, outlier_share=share)
 
 
+def renumbered(cal: Calibration, rows: np.ndarray | None) -> Calibration:
+    """The calibration with the rows its quality figures name (outliers, readings at a rail) taken
+    from positions in the readings to ``rows``, their row numbers in the recording (None: as they are)."""
+    q = cal.quality
+    if rows is None or q is None:
+        return cal
+    return cal.replace(quality=replace(q, outliers=tuple(int(rows[i]) for i in q.outliers),
+                                       saturated_rows=tuple(int(rows[i]) for i in q.saturated_rows)))
+
+
 def check_in_time(cal: Calibration, readings: np.ndarray, options: FitOptions, *, time=None, rows=None,
                   fitted=None) -> Calibration:
     """Step 9 and the refusal rules for a calibration made outside :func:`fit_prepared` (the fits with
@@ -166,16 +176,17 @@ def check_in_time(cal: Calibration, readings: np.ndarray, options: FitOptions, *
     return judge(with_time_check(cal, tc), options.nominal_gain, options.checks)
 
 
-def examine_prepared(prep: Prepared, cal: Calibration, inlier: np.ndarray) -> changes.TimeCheck:
+def examine_prepared(prep: Prepared, cal: Calibration, inlier: np.ndarray) -> changes.TimeCheck | None:
     """Step 9 on prepared readings: every usable reading in its recorded order (those the screen set
-    aside too, as not fitted); a streamed fit's uniform sample in stream order."""
+    aside too, as not fitted); a streamed fit's uniform sample in stream order (None: a streamed fit
+    without one, whose readings were not kept in order)."""
     if prep.sample is not None and prep.sample_rows is not None:  # the M-estimator's inlier band on the sample
         r = np.abs(np.linalg.norm(cal.apply(prep.sample), axis=1) / cal.field - 1.0)
         fitted = r <= TUKEY_C * cal.quality.noise_percent / 100
         return changes.examine(prep.sample, cal.offset, cal.matrix, cal.field, rows=prep.sample_rows, sparse=True,
                                fitted=fitted)
-    if prep.basis.startswith("streamed"):  # a spread subsample: not consecutive readings
-        return changes.TimeCheck(False, float("nan"), float("nan"), 0.0, checked=False)
+    if prep.basis.startswith("streamed"):  # a spread subsample: not consecutive readings, nothing to examine
+        return None
     x, rows, fitted, t = prep.x, prep.idx, inlier, prep.time
     if prep.rejected_x is not None and len(prep.rejected_x):
         rows = np.concatenate([prep.idx, prep.rejected])
@@ -187,14 +198,15 @@ def examine_prepared(prep: Prepared, cal: Calibration, inlier: np.ndarray) -> ch
     return changes.examine(x, cal.offset, cal.matrix, cal.field, rows=rows, time=t, fitted=fitted)
 
 
-def with_time_check(cal: Calibration, tc: changes.TimeCheck) -> Calibration:
+def with_time_check(cal: Calibration, tc: changes.TimeCheck | None) -> Calibration:
     """The calibration with step 9's figures: noise, model error (added to the predicted errors, eq. (2)
-    of :mod:`spherecal.fit.changes`), changes and stationary parts."""
+    of :mod:`spherecal.fit.changes`), changes and stationary parts (None: not examined)."""
     q = cal.quality
+    if tc is None or q is None:
+        return cal
     me = tc.model_error if tc.ordered else float("nan")
     kw = dict(short_term_noise_percent=100 * tc.noise, model_error_percent=100 * me,
-              readings_ordered=bool(tc.ordered) if tc.checked or not tc.ordered else None,
-              changes=tuple(tc.changes), segments=tuple(tc.segments))
+              readings_ordered=bool(tc.ordered), changes=tuple(tc.changes), segments=tuple(tc.segments))
     if tc.ordered and me > 0:
         kw.update(widened(q, me))
     return cal.replace(quality=replace(q, **kw))

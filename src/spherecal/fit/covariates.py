@@ -138,8 +138,8 @@ def check_covariates(C: np.ndarray, names: list[str]) -> np.ndarray:
 
 
 def fit_covariates(samples: ArrayLike, covariates: Mapping[str, ArrayLike], options: FitOptions | None = None, *,
-                   metadata: dict | None = None, time: ArrayLike | None = None, time_check: bool = True,
-                   **option_values: Any) -> Calibration:
+                   metadata: dict | None = None, time: ArrayLike | None = None, rows: ArrayLike | None = None,
+                   time_check: bool = True, **option_values: Any) -> Calibration:
     """Fit the ellipsoid with an offset that moves with covariates, eq. (1), selecting them by BIC.
 
     Parameters
@@ -155,6 +155,8 @@ def fit_covariates(samples: ArrayLike, covariates: Mapping[str, ArrayLike], opti
         Entries merged into the calibration's metadata.
     time : array_like, shape (n,), optional
         Time stamps of the readings (seconds), for the report of changes.
+    rows : array_like of int, shape (n,), optional
+        The readings' row numbers in the recording (a part of it), which the report gives.
     time_check : bool
         Examine the compensated readings in their order for changes of the calibration (step 9 of
         :mod:`spherecal.fit.core`): a drift the covariates explain is not a change.
@@ -184,14 +186,17 @@ def fit_covariates(samples: ArrayLike, covariates: Mapping[str, ArrayLike], opti
     """
     opts = options_from(options, option_values)
     with single_blas_thread():
-        cal, compensated, rows = _fit_covariates(samples, covariates, opts, metadata)
-    if not time_check:
-        return cal
-    from .core import check_in_time
+        cal, compensated, rows = _fit_covariates(samples, covariates, opts, metadata)  # rows: positions
+    from .core import check_in_time, renumbered
+    from .prepare import check_rows
 
+    given = check_rows(rows, len(np.asarray(samples)))
+    if not time_check:
+        return renumbered(cal, given)
     t = None if time is None else np.asarray(time, dtype=float).ravel()[rows]
     fitted = ~np.isin(rows, np.asarray(cal.quality.outliers, dtype=np.int64)) if cal.quality is not None else None
-    return check_in_time(cal, compensated, opts, time=t, rows=rows, fitted=fitted)
+    return check_in_time(renumbered(cal, given), compensated, opts, time=t,
+                         rows=rows if given is None else given[rows], fitted=fitted)
 
 
 def _fit_covariates(samples, covariates, opts: FitOptions, metadata):

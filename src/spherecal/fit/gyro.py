@@ -696,7 +696,7 @@ def check_rates(w: np.ndarray) -> None:
 def fit_gyro(samples: ArrayLike, gyro: ArrayLike, time: ArrayLike, options: FitOptions | None = None, *,
              gyro_time: ArrayLike | None = None, gyro_units: str = "rad/s", window: float = WINDOW_S,
              estimate_delay: bool = False, covariates: Mapping[str, ArrayLike] | None = None,
-             metadata: dict | None = None, **option_values: Any) -> Calibration:
+             metadata: dict | None = None, rows: ArrayLike | None = None, **option_values: Any) -> Calibration:
     """Gyro-aided fit of a magnetometer: the ellipsoid, the gyroscope's bias and its axes (module docstring).
 
     Parameters
@@ -723,6 +723,8 @@ def fit_gyro(samples: ArrayLike, gyro: ArrayLike, time: ArrayLike, options: FitO
         the rest (the offset of eq. 2 becomes that of eq. 1 there).
     metadata : dict, optional
         Entries merged into the calibration's metadata.
+    rows : array_like of int, shape (n,), optional
+        The readings' row numbers in the recording (a part of it), which the report gives.
     **option_values
         Any field of :class:`FitOptions`.
 
@@ -751,14 +753,19 @@ def fit_gyro(samples: ArrayLike, gyro: ArrayLike, time: ArrayLike, options: FitO
     >>> bool(s.score(cal)["norm_rms"] < s.score(spherecal.fit(s.raw, checks=False))["norm_rms"] / 3)
     True
     """
+    from .core import renumbered
+    from .prepare import check_rows
+
     opts = options_from(options, option_values)
+    given = check_rows(rows, len(np.asarray(samples)))
     with single_blas_thread():
-        return _fit_gyro(samples, gyro, time, opts, gyro_time, gyro_units, window, estimate_delay, metadata,
-                         covariates)
+        cal = _fit_gyro(samples, gyro, time, opts, gyro_time, gyro_units, window, estimate_delay, metadata,
+                        covariates, given)
+    return renumbered(cal, given)
 
 
 def _fit_gyro(samples, gyro, time, opts: FitOptions, gyro_time, gyro_units, window, estimate_delay,
-              metadata, covariates=None) -> Calibration:
+              metadata, covariates=None, given=None) -> Calibration:
     from .core import fit
 
     x = np.asarray(samples, dtype=float)
@@ -874,7 +881,7 @@ def _fit_gyro(samples, gyro, time, opts: FitOptions, gyro_time, gyro_units, wind
         why = verdict or ("the readings lie in a plane: the offset along the turning axis cannot be found with or "
                           "without a gyroscope (held as the planar model says); the planar fit is reported")
         return _in_time(_with_gyro(plain, g, s, scale, notes + [why], {**gyro_meta, "chosen": "plain", "reason": why},
-                                   method=plain.method), x, t, fin, opts, C)
+                                   method=plain.method), x, t, fin, opts, C, given)
     g = solve(xn, t, tg, w, valid, b0, S0, start=start, **base)
     if g.sig_g > KAPPA_MAX:
         why = (f"the gyroscope does not agree with the magnetometer: the readings turn unlike the integrated rates "
@@ -882,7 +889,7 @@ def _fit_gyro(samples, gyro, time, opts: FitOptions, gyro_time, gyro_units, wind
                "gyroscope, other columns, a scale-factor error, or time stamps out of step?): the plain fit is reported")
         gp = solve(xn, t, tg, w, valid, b0, S0, fit_ellipsoid=False, start=start, **base)
         return _in_time(_with_gyro(plain, gp, s, scale, notes + [why], {**gyro_meta, "chosen": "plain", "reason": why},
-                                   method=plain.method), x, t, fin, opts, C)
+                                   method=plain.method), x, t, fin, opts, C, given)
     held = []
     cb = g.cov[:3, :3] if g.cov is not None else None
     if cb is not None and np.all(np.isfinite(cb)):
@@ -897,11 +904,11 @@ def _fit_gyro(samples, gyro, time, opts: FitOptions, gyro_time, gyro_units, wind
                         f"(posterior std {np.sqrt(lam[-1]):.2f} radii with the gyroscope); under pure yaw the offset "
                         "along the yaw axis cannot be found with or without a gyroscope")
     return _assemble(plain, g, xn, valid, centre, s, scale, opts, notes, held, {**gyro_meta, "chosen": "gyro"},
-                     Z=Z, covariate_names=list(terms), C=C, fin=fin, t=t)
+                     Z=Z, covariate_names=list(terms), C=C, fin=fin, t=t, given=given)
 
 
 def _in_time(cal: Calibration, x: np.ndarray, t: np.ndarray, fin: np.ndarray, opts: FitOptions,
-             C: np.ndarray | None) -> Calibration:
+             C: np.ndarray | None, given: np.ndarray | None) -> Calibration:
     """Step 9 of :mod:`spherecal.fit.core` and the refusal rules on the readings the calibration takes
     as they are (the covariates' offsets taken out), in their order."""
     from .core import check_in_time
@@ -911,7 +918,8 @@ def _in_time(cal: Calibration, x: np.ndarray, t: np.ndarray, fin: np.ndarray, op
     if C is not None and cal.offset_terms:
         xc = xc - C[rows] @ np.column_stack([np.asarray(v) for v in cal.offset_terms.values()]).T
     out = np.asarray(cal.quality.outliers, dtype=np.int64) if cal.quality is not None else np.zeros(0, dtype=np.int64)
-    return check_in_time(cal, xc, opts, time=t[rows], rows=rows, fitted=~np.isin(rows, out))
+    return check_in_time(cal, xc, opts, time=t[rows], rows=rows if given is None else given[rows],
+                         fitted=~np.isin(rows, out))
 
 
 def _check_ratio(ratio: float, units: str) -> None:
@@ -959,7 +967,7 @@ def _gyro_meta(g: GyroSolution, extra: dict) -> dict:
 
 
 def _assemble(plain, g: GyroSolution, xn, valid, centre, s, scale, opts, notes, held, gyro_meta, *, Z=None,
-              covariate_names=(), C=None, fin=None, t=None) -> Calibration:
+              covariate_names=(), C=None, fin=None, t=None, given=None) -> Calibration:
     from .core import changes, judge, with_time_check
     from .prepare import prepare
     from .solution import Frame, Solution, assemble
@@ -983,6 +991,7 @@ def _assemble(plain, g: GyroSolution, xn, valid, centre, s, scale, opts, notes, 
     cal = assemble(prep, sol, field=opts.field, method="gyro-aided", sensor=opts.sensor, units=opts.units,
                    calibrated_units=opts.calibrated_units, metadata=meta)
     rows = np.flatnonzero(ok)  # step 9 on the compensated readings, which this offset takes
+    rows = rows if given is None else given[rows]
     tc = changes.examine(xc[ok], cal.offset, cal.matrix, cal.field, rows=rows, fitted=inlier[ok],
                          time=None if t is None else t[ok])
     cal = with_time_check(cal, tc).replace(**_gyro_fields(g, scale))

@@ -22,6 +22,8 @@ from .core import fit
 from .options import FitOptions, options_from
 from .prepare import check_time, validate
 
+DEPTH = 2  # a part refused because it changed again is split again, this many times at most
+
 
 @dataclass(frozen=True)
 class Part:
@@ -41,8 +43,10 @@ class Part:
 
     def to_dict(self) -> dict:
         """The part as strict-JSON values (the calibration as :meth:`Calibration.to_dict`)."""
+        from ..quality import plain
+
         return {"part": self.part, "rows": [list(s) for s in self.stretches],
-                "times": [list(t) for t in self.times] if self.times is not None else None,
+                "times": plain([list(t) for t in self.times]) if self.times is not None else None,
                 "calibration": self.calibration.to_dict() if self.calibration is not None else None,
                 "refused": self.refusal}
 
@@ -92,8 +96,10 @@ def fit_segments(samples: ArrayLike, options: FitOptions | None = None, *, time:
     >>> from spherecal.simulate_hand import simulate_hand, with_change
     >>> rec = with_change(simulate_hand(3000, seed=1), "jump", 0.1)
     >>> result = fit_segments(rec.raw, time=rec.time)
-    >>> [(p.stretches, p.calibration is not None) for p in result.parts]
-    [(((0, 1500),), True), (((1500, 3000),), True)]
+    >>> [p.calibration is not None for p in result.parts], result.changes[0].kind
+    ([True, True], 'offset')
+    >>> result.parts[0].stretches[0][0], result.parts[1].stretches[0][1]  # the change's span is in neither
+    (0, 3000)
     """
     opts = options_from(options, option_values)
     x = np.asarray(samples)
@@ -108,20 +114,41 @@ def fit_segments(samples: ArrayLike, options: FitOptions | None = None, *, time:
     return segments_by(fit_rows, len(x), t)
 
 
-def segments_by(fit_rows: Callable[[np.ndarray, bool], Calibration], n: int, time=None) -> Segmented:
-    """:func:`fit_segments` with any fit: ``fit_rows(rows, checks)`` fits the readings of ``rows``
-    (row numbers 0..n-1, in order) with the refusal rules enforced or not (the sensor workflows of
-    the command line pass theirs); ``time``: the rows' time stamps, for the parts' report."""
+
+
+def segments_by(fit_rows: Callable[[np.ndarray, bool], Calibration], n: int, time=None, rows=None,
+                depth: int = DEPTH) -> Segmented:
+    """:func:`fit_segments` with any fit: ``fit_rows(positions, checks)`` fits the readings at
+    ``positions`` (0..n-1, in order) with the refusal rules enforced or not (the sensor workflows of
+    the command line pass theirs), reporting rows as ``rows[positions]`` (``rows``: the recording's
+    row number of each position, default the positions); ``time``: the positions' time stamps. A part
+    refused because it changed again is split again, ``depth`` times at most. The parts are numbered
+    in the order they start, and their stretches are given in rows."""
+    base = np.arange(n) if rows is None else np.asarray(rows)
     whole = fit_rows(np.arange(n), False)
     q = whole.quality
-    stretches = q.segments if q is not None and q.segments else ((0, n, 0),)
-    by_part: dict = {}
-    for a, b, k in stretches:
-        by_part.setdefault(int(k), []).append((int(a), int(b)))
     changes = tuple(q.changes) if q is not None else ()
-    if len(by_part) == 1:  # stationary, or a change with no stationary part (a drift): the plain fit
-        by_part = {0: [(0, n)]}
-    return Segmented(changes, tuple(_fit_part(fit_rows, time, k, by_part[k]) for k in sorted(by_part)))
+    pieces = _pieces(q.segments if q is not None else (), base, np.arange(n))
+    if len(pieces) <= 1:  # stationary, or a change with no stationary part (a drift): the plain fit
+        pieces = [np.arange(n)]
+    parts = []
+    for pos in pieces:
+        parts += _fit_part(fit_rows, time, base, pos, depth)
+    parts.sort(key=lambda p: p.stretches[0][0])
+    return Segmented(changes, tuple(Part(k + 1, p.stretches, p.times, p.calibration, p.refusal)
+                                    for k, p in enumerate(parts)))
+
+
+def _pieces(segments, base, pos) -> list:
+    """The positions (among ``pos``) of each part of ``segments`` (first row, last row + 1, part), in
+    rows ``base[pos]``."""
+    by_part: dict = {}
+    rows = base[pos]
+    for a, b, k in segments:
+        lo, hi = np.searchsorted(rows, a), np.searchsorted(rows, b)
+        if hi > lo:
+            by_part.setdefault(int(k), []).append(pos[lo:hi])
+    return [np.concatenate(v) for _, v in sorted(by_part.items())]
 
 
 def _stretches_of(rows) -> list:
@@ -131,11 +158,21 @@ def _stretches_of(rows) -> list:
     return [[int(p[0]), int(p[-1]) + 1] for p in np.split(r, cut) if len(p)]
 
 
-def _fit_part(fit_rows, t, k, stretches) -> Part:
-    rows = np.concatenate([np.arange(a, b) for a, b in stretches])
-    times = tuple((float(t[a]), float(t[b - 1])) for a, b in stretches) if t is not None else None
+def _fit_part(fit_rows, t, base, pos, depth) -> list:
+    """The part at positions ``pos`` fitted (a list of one Part), or, refused because it changed again
+    and ``depth`` allows, its own parts."""
+    pos = np.asarray(pos)
+    runs = [np.asarray(r) for r in np.split(pos, np.flatnonzero(np.diff(pos) != 1) + 1) if len(r)]
+    stretches = tuple((int(base[r[0]]), int(base[r[-1]]) + 1) for r in runs)
+    times = tuple((float(t[r[0]]), float(t[r[-1]])) for r in runs) if t is not None else None
     try:
-        cal = fit_rows(rows, True)
+        cal = fit_rows(pos, True)
     except InsufficientDataError as exc:
-        return Part(k + 1, tuple(stretches), times, None, str(exc))
-    return Part(k + 1, tuple(stretches), times, cal)
+        inner = _pieces(exc.segments, base, pos) if "changed" in exc.reasons and exc.segments else []
+        if depth > 0 and len(inner) > 1:
+            out = []
+            for p in inner:
+                out += _fit_part(fit_rows, t, base, p, depth - 1)
+            return out
+        return [Part(0, stretches, times, None, str(exc))]
+    return [Part(0, stretches, times, cal)]

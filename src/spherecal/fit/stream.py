@@ -170,26 +170,29 @@ class UniformSample:
         self.rng = np.random.default_rng(seed)
         self.keys = np.zeros(0)
         self.rows = np.zeros((0, 3))
-        self.index = np.zeros(0, dtype=np.int64)  # of each kept reading among the usable ones, in stream order
+        self.index = np.zeros(0, dtype=np.int64)  # the row number of each kept reading in the stream
         self.seen = 0
 
     def add(self, block) -> None:
         """A block: a (k, 3) array, or a lazy block (``all_usable`` True, ``len()`` and
         ``rows(index)``) of which only the rows that enter are parsed; the sample is the same."""
         lazy = getattr(block, "all_usable", False) is True
+        rows = None  # the row numbers of the usable readings, when some are not
         if lazy:
-            n = len(block)
+            n = total = len(block)
         else:
             x = np.asarray(block, dtype=float)
+            total = len(x)
             ok = usable_rows(x)
             if not ok.all():
-                x = x[ok]
+                x, rows = x[ok], np.flatnonzero(ok)
             n = len(x)
         if not n:
+            self.seen += total
             return
         k = self.rng.random(n)
-        idx = self.seen + np.arange(n, dtype=np.int64)
-        self.seen += n
+        idx = self.seen + (np.arange(n, dtype=np.int64) if rows is None else rows.astype(np.int64))
+        self.seen += total
         if len(self.keys) >= self.capacity:  # only keys below the largest kept can enter
             enter = k < self.keys.max()
             k, idx = k[enter], idx[enter]
@@ -216,15 +219,18 @@ MAX_REJECTED_ROWS = 100_000  # row numbers of screened readings kept for the rep
 
 
 def fit_stream(make_blocks: Callable[[], Iterable[np.ndarray]], options: FitOptions | None = None, *,
-               start=None, metadata: dict | None = None, **option_values):
+               start=None, metadata: dict | None = None, first_row: int = 0, **option_values):
     """Fit from a source that can be read twice: ``make_blocks()`` returns a fresh iterator of (k, 3)
     blocks of readings. ``options`` and ``option_values`` as for :func:`spherecal.fit`; the result is
-    the same calibration as the in-memory fit's, up to the subsample the refinement runs on."""
+    the same calibration as the in-memory fit's, up to the subsample the refinement runs on.
+    ``first_row``: the row number of the source's first reading in the recording (a part of it),
+    from which every reported row is counted."""
     with single_blas_thread():
-        return _fit_stream(make_blocks, options_from(options, option_values), start, metadata)
+        cal = _fit_stream(make_blocks, options_from(options, option_values), start, metadata, int(first_row))
+    return cal
 
 
-def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
+def _fit_stream(make_blocks, opts: FitOptions, start, metadata, first_row: int = 0):
     seed, max_refine = opts.seed, opts.max_refine
     robust = opts.method == "robust"
     acc = MomentAccumulator()
@@ -295,9 +301,9 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata):
     if len(rows) < n_used:
         basis = (f"streamed: moments of all {n_used} readings" + (" not set aside" if n_rejected else "") +
                  f", refinement and quality figures on a well-spread subsample of {len(rows)}")
-    prep = Prepared(rows, index, n_total, acc.n_dropped, c, s, Sn, basis=basis,
-                    rejected=np.asarray(rejected, dtype=np.int64),
+    prep = Prepared(rows, index + first_row, n_total, acc.n_dropped, c, s, Sn, basis=basis,
+                    rejected=np.asarray(rejected, dtype=np.int64) + first_row,
                     start=(sc.centre, sc.matrix) if sc is not None and sc.centre is not None else None,
                     n_rejected=n_rejected, sample=sample.ordered() if robust and len(sample.rows) else None,
-                    sample_rows=np.sort(sample.index) if robust and len(sample.rows) else None)
+                    sample_rows=np.sort(sample.index) + first_row if robust and len(sample.rows) else None)
     return fit_prepared(prep, opts, start=start, metadata=metadata)

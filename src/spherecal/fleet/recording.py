@@ -192,9 +192,6 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
         axes_mod.parse(s.axes)
     fmt = s.format or io.detect_format(path)
     big = s.stream or (io.text.file_size(path) > io.STREAM_BYTES and fmt in ("text", "parquet"))
-    if big and getattr(s, "range", None):
-        raise InputError("--range: a streamed fit (--stream, or a file above "
-                         f"{io.STREAM_BYTES >> 20} MB) reads every reading; cut the part out of the file first")
     if big:
         from concurrent.futures import ThreadPoolExecutor
 
@@ -204,11 +201,17 @@ def fit_file(path: str | Path, s: Any, *, progress: Callable | None = None,
         make_blocks, names = io.stream(path, columns=s.columns, sensor=sensor, format=fmt, axes=s.axes,
                                        progress=progress, lazy=True)
         make_blocks = checked_blocks(make_blocks, path)
+        first = 0
+        if getattr(s, "range", None):  # a part of the stream: its rows are counted from the file's first
+            from ..io.ranges import stream_range
+
+            make_blocks, first = stream_range(make_blocks, s.range)
         meta = {"source": {"path": path, "name": Path(path).name, "columns": names,
-                           "sha256": None, "streamed": True}, **extra}
+                           "sha256": None, "streamed": True,
+                           **({"range": s.range} if getattr(s, "range", None) else {})}, **extra}
         with ThreadPoolExecutor(max_workers=1) as pool:  # hashing releases the GIL: it runs beside the passes
             digest = pool.submit(io.sha256, path)
-            cal = fit_stream(make_blocks, fit_options(s, **decided), metadata=meta)
+            cal = fit_stream(make_blocks, fit_options(s, **decided), metadata=meta, first_row=first)
             source = dict(cal.metadata["source"], sha256=digest.result())
         return axes_mod.fold(cal.replace(metadata={**cal.metadata, "source": source}), s.axes)
     rec = read_file(path, s, axes=s.axes, progress=progress, on_notes=on_notes)
@@ -244,7 +247,7 @@ def part_of(rec: Recording, s: Any) -> tuple[Recording, np.ndarray | None]:
         return rec, None
     from ..io.ranges import select_range
 
-    return select_range(rec, spec)
+    return select_range(rec, spec, fs=getattr(s, "fs", None))
 
 
 def fit_readings(rec: Recording, s: Any, *, source: dict, gyro: Callable[[], np.ndarray | None] | None = None,

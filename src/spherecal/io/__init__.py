@@ -102,12 +102,14 @@ class Recording:
         return self._stated_rate()
 
     def _time_unit(self) -> float:
-        """Seconds per unit of the time column (ms or us by its name)."""
+        """Seconds per unit of the time column (ms, us or ns by its name)."""
         name = (self.metadata.get("_time_column") or "").lower()
         if "ms" in name or "milli" in name:
             return 1e-3
         if "us" in name or "micro" in name:
             return 1e-6
+        if name.endswith("ns") or "nano" in name:
+            return 1e-9
         return 1.0
 
     def _stated_rate(self) -> float | None:

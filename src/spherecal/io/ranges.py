@@ -55,9 +55,9 @@ def parse(spec: str) -> tuple[str, float | None, float | None]:
     return kinds.pop(), va, vb
 
 
-def select_range(rec, spec: str):
+def select_range(rec, spec: str, fs: float | None = None):
     """The readings of ``rec`` (a :class:`~spherecal.io.Recording`) in the range ``spec``, and their
-    row numbers.
+    row numbers; ``fs``: the rate (Hz) that times the readings of a file without a time column.
 
     Raises
     ------
@@ -73,12 +73,53 @@ def select_range(rec, spec: str):
         rows = np.arange(lo, hi)
     else:
         t = rec.seconds()
+        if t is None and fs:
+            t = np.arange(n) / float(fs)
         if t is None:
             raise InputError(f"{OPTION}: {rec.path} has no time column and states no rate: give the range in "
                              "reading numbers (1500:3000), or the rate with --fs")
+        back = np.flatnonzero(np.diff(t[np.isfinite(t)]) < 0)
+        if len(back):
+            raise InputError(f"{OPTION}: the time stamps of {rec.path} go back (at reading {int(back[0]) + 1}: sessions "
+                             "appended?), so a time may be in the file twice: give the range in reading numbers "
+                             "(1500:3000)")
         sel = np.isfinite(t) & (t >= (-np.inf if a is None else a)) & (t < (np.inf if b is None else b))
         rows = np.flatnonzero(sel)
         if not len(rows):
             raise InputError(f"{OPTION}: {spec!r} holds no reading of {rec.path}, whose times run from "
                              f"{np.nanmin(t):.6g} s to {np.nanmax(t):.6g} s")
     return rec.select(rows, f"fitting readings {int(rows[0])} to {int(rows[-1])} of {n} ({OPTION} {spec})"), rows
+
+
+def stream_range(make_blocks, spec: str):
+    """A re-readable block source (a streamed file's) cut to the range ``spec`` of reading numbers,
+    and the first row it keeps (a streamed fit numbers its rows from there).
+
+    Raises
+    ------
+    InputError
+        A range in seconds (a streamed file's time column is not read), or malformed.
+    """
+    kind, a, b = parse(spec)
+    if kind != "rows":
+        raise InputError(f"{OPTION}: a streamed fit reads no time column; give the range in reading numbers "
+                         f"(1500:3000), found {spec!r}")
+    lo, hi = int(a or 0), (None if b is None else int(b))
+
+    def gen():
+        row = 0
+        for block in make_blocks():
+            k = len(block)
+            first, last = row, row + k
+            row = last
+            if last <= lo:
+                continue
+            if hi is not None and first >= hi:
+                break
+            if first >= lo and (hi is None or last <= hi):
+                yield block  # whole (a lazy block stays lazy)
+                continue
+            x = np.asarray(block, dtype=float)
+            yield x[max(lo - first, 0):(k if hi is None else min(hi - first, k))]
+
+    return gen, lo

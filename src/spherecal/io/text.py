@@ -31,7 +31,8 @@ _SNIFF_BYTES = 1 << 16
 _BLOCK_BYTES = 1 << 22
 _MIN_RUN = 3
 _AXIS_RE = re.compile(r"(?<![a-z])([xyz])(?![a-z])|(?<=[a-z])([xyz])$|^([xyz])(?=[a-z_])", re.I)
-TIME_NAMES = ("t", "time", "t_s", "timestamp", "time_s", "ts", "seconds", "t_ms", "time_ms", "millis")
+TIME_NAMES = ("t", "time", "t_s", "timestamp", "time_s", "ts", "seconds", "t_ms", "time_ms", "millis", "timestamp_ms",
+              "t_us", "time_us", "timestamp_us", "micros", "t_ns", "time_ns", "timestamp_ns")
 
 
 @dataclass

@@ -175,6 +175,7 @@ class LiveSession:
                     continue
                 x = d.xyz[:d.n].copy()
                 t = d.t[:d.n].copy()
+                gen = self.version  # readings cleared, dropped or kept meanwhile: this fit is of the old ones
                 if len(x) == d.fit_n and (d.fit_final or not final):
                     continue
             kw = dict(self.fit_kwargs, time=t - self.t0)  # seconds since the session started: a change is timed
@@ -213,7 +214,7 @@ class LiveSession:
                 cal, err = None, f"the fit failed unexpectedly ({type(exc).__name__}: {exc}); this is a bug in spherecal"
             with self.lock:
                 d = self.sensors.get(name)
-                if d is None:
+                if d is None or self.version != gen:
                     continue
                 d.cal, d.fit_error, d.fit_n, d.fit_final = cal, err, len(x), final
                 d.fit_changes, d.fit_segments = refused
