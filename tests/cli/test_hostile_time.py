@@ -40,7 +40,10 @@ def work(tmp_path_factory):
     t2[1500:] -= t2[1500]  # the second session's clock starts again
     _csv(w / "restart.csv", np.column_stack([t2, appended.raw]), header="t_s,mx,my,mz")
     _timed(w / "three.csv", with_change(base, "jump", 0.07, at=(1 / 3, 2 / 3)))
-    _timed(w / "motor.csv", with_change(base, "switching", 0.07, rate=1 / 3))
+    motor = with_change(base, "switching", 0.07, rate=1 / 3)
+    _timed(w / "motor.csv", motor)
+    _csv(w / "motor_current.csv", np.column_stack([motor.time, motor.raw, 20.0 * motor.state]),
+         header="t_s,mx,my,mz,current")
     _timed(w / "drift.csv", with_change(base, "drift", 0.20))
     _timed(w / "range.csv", with_change(base, "gain", 0.25))
     shuffled = with_change(base, "shuffle", 0.10)
@@ -121,6 +124,11 @@ def _check_two_parts(w, out, err):
     assert d["changes"][0]["time"] == pytest.approx(30.0, abs=1.0)
 
 
+def _no_change(out):
+    q = json.loads(out)["quality"]
+    assert q["changes"] == [] and q["readings_ordered"] is True
+
+
 def _parts_within(out, lo, hi):
     d = json.loads(out)
     rows = [r for p in d["parts"] for r in p["rows"]]
@@ -135,6 +143,10 @@ CASES = [
          check=_refused_with("--range START:END")),
     Case("motor-switching", "fit {w}/motor.csv", 3, r"changed: .*the readings switch \d+ times between two states",
          check=_refused_with("--covariates current")),
+    Case("motor-with-its-current-column", "fit {w}/motor_current.csv --columns mx,my,mz", 3,
+         r"changed: .*switch.* The file has a column 'current': .*--covariates current"),
+    Case("motor-explained-by-its-current", "fit {w}/motor_current.csv --columns mx,my,mz --covariates current --json",
+         0, r"^$", check=lambda w, out, err: _no_change(out)),
     Case("drift", "fit {w}/drift.csv", 3, r"changed: .*a drift from reading 0 .* the offset by (19|20|21)\.\d %",
          check=_refused_with("warm up")),
     Case("range-change", "fit {w}/range.csv", 3, r"changed: .*reading 1\d\d\d .*the gain by \+2\d\.\d %",

@@ -66,12 +66,32 @@ def fit_recording(args: argparse.Namespace) -> Calibration:
     InsufficientDataError
         The readings cannot support a calibration (exit 3).
     """
+    from ..errors import InsufficientDataError
     from ..fleet.recording import fit_file
 
-    cal = extended_fit(args)  # --gyro-columns / --gyro-file / --covariates of a magnetometer
-    if cal is not None:
-        return cal
-    return fit_file(args.file, args, progress=args.progress, on_notes=common.print_notes)
+    try:
+        cal = extended_fit(args)  # --gyro-columns / --gyro-file / --covariates of a magnetometer
+        if cal is not None:
+            return cal
+        return fit_file(args.file, args, progress=args.progress, on_notes=common.print_notes)
+    except InsufficientDataError as exc:
+        raise with_covariate_hint(exc, args) from None
+
+
+def with_covariate_hint(exc, args: argparse.Namespace):
+    """A ``changed`` refusal of a file that has a current, throttle or temperature column, with the
+    advice to give it (``--covariates NAME``) when it is not given already."""
+    from .. import io
+    from ..errors import InsufficientDataError
+
+    if "changed" not in getattr(exc, "reasons", ()) or getattr(args, "covariates", None):
+        return exc
+    names = io.covariate_columns(args.file)
+    if not names:
+        return exc
+    return InsufficientDataError(f"{exc}. The file has a column {', '.join(repr(n) for n in names)}: if the change moves "
+                                 f"with it, --covariates {','.join(names)} fits the offset that moves with it",
+                                 reasons=exc.reasons, changes=exc.changes, segments=exc.segments)
 
 
 def extended_fit(args: argparse.Namespace) -> Calibration | None:

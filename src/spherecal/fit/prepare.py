@@ -235,12 +235,16 @@ def check_time(time, n: int) -> np.ndarray | None:
     """The rows' time stamps as floats (NaN where missing), or an error naming ``time``."""
     if time is None:
         return None
+    a = np.asarray(time)
+    if a.dtype.kind not in "biuf" and a.dtype != object:
+        raise InputError(f"time: expected time stamps in seconds (real numbers), found {a.dtype}; convert dates "
+                         "to seconds first")
     try:
-        t = np.asarray(time, dtype=float).ravel()
+        t = np.asarray(a, dtype=float)
     except (TypeError, ValueError) as exc:
         raise InputError(f"time: expected one time stamp in seconds per reading ({exc})") from None
-    if len(t) != n:
-        raise InputError(f"time: expected one time stamp per reading ({n}), found {len(t)}")
+    if t.ndim != 1 or len(t) != n:
+        raise InputError(f"time: expected one time stamp per reading ({n}), found shape {t.shape}")
     return t
 
 

@@ -25,8 +25,9 @@ Saturation (clipping)
 Repeated rows (a logger faster than its sensor, or stuck)
     Runs of consecutive identical rows are normal when the sensor is slower than the logger (each
     value is repeated :math:`N` times, :math:`N` the median run length); a run longer than
-    :math:`\max(16, 8N)` is a logger that kept writing the last value while the sensor was not read
-    (a dropped bus, a hung driver). Such a run counts as :math:`N` readings, so that it cannot
+    :math:`\max(32, 8N, 0.005\,n)` (a quantised sensor lying still repeats its value for a while) is
+    a logger that kept writing the last value while the sensor was not read (a dropped bus, a hung
+    driver). Such a run counts as :math:`N` readings, so that it cannot
     outweigh the measured ones (200 000 repeats of one value beside 1000 readings made the screen
     set the readings aside). Runs of the sensor's own rate are kept: their correlated residuals
     make the fit's uncertainty count the distinct readings (eq. (6) of :mod:`spherecal.fit.geometric`).
@@ -44,7 +45,7 @@ MAX_SATURATED = 0.2  # share of the readings at rails above which the recording 
 RAIL_MIN, RAIL_SHARE, RAIL_BAND, RAIL_QUANTA, RAIL_MOVING = 5, 0.002, 0.02, 3, 0.02
 CONVERTER_BITS = range(7, 16)
 CONVERTER_MIN = 3
-RUN_MIN, RUN_FACTOR = 16, 8
+RUN_MIN, RUN_FACTOR, RUN_SHARE = 32, 8, 0.005
 
 
 @dataclass(frozen=True)
@@ -125,7 +126,7 @@ def repeated_runs(x: np.ndarray) -> tuple[np.ndarray, dict | None]:
     starts = np.flatnonzero(new)
     lengths = np.diff(np.append(starts, n))
     typical = int(np.median(lengths))
-    limit = max(RUN_MIN, RUN_FACTOR * typical)
+    limit = max(RUN_MIN, RUN_FACTOR * typical, RUN_SHARE * n)
     long = np.flatnonzero(lengths > limit)
     if not len(long):
         return keep, None

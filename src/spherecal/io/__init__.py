@@ -545,6 +545,31 @@ def find_columns(path: str | Path, kind: str) -> str | None:
     return None
 
 
+COVARIATE_NAMES = ("current", "curr", "amps", "battery_current", "throttle", "thr", "thrust", "pwm", "motor",
+                   "temperature", "temp", "temp_c", "t_degc", "heater")
+
+
+def covariate_columns(path: str | Path) -> list[str]:
+    """The columns of a text file's header named like a covariate (a current, throttle or temperature).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    list of str
+        Their names as the header spells them (empty when the file is not text or has none).
+    """
+    if detect_format(path) != "text":
+        return []
+    try:
+        info = text.sniff(path)
+    except InputError:
+        return []
+    return [h for h in info.header or [] if h.strip().lower() in COVARIATE_NAMES]
+
+
 def stream(path: str | Path, *, columns: str | list | None = None, sensor: str | None = None,
            format: str | None = None, axes: str | None = None, progress: text.ProgressCallback | None = None,
            lazy: bool = False, **kw) -> tuple:
