@@ -90,3 +90,17 @@ def test_coarse_counts_and_quiet_poses_are_no_rails():
     for seed in range(3):
         s = simulate(1200, coverage="poses", n_poses=12, counts_per_unit=256, noise=0.1 / 256, seed=seed)
         assert rails(s.raw)[1] == ()
+
+
+def test_a_streamed_recording_sets_its_rails_aside():
+    from spherecal.fit.stream import fit_stream
+
+    rec = with_change(simulate_hand(20000, seed=3), "clip", 0.1, axes=1)
+    cal = fit_stream(lambda: (rec.raw[i:i + 3000] for i in range(0, 20000, 3000)))
+    q = cal.quality
+    assert q.n_saturated == 2000 and q.saturated[0]["count"] == 2000 and len(q.saturated_rows) == 2000
+    assert q.n_samples == 20000 and q.n_dropped == 0
+    assert max(rec.error(cal)["rms"]) < 0.001
+    heavy = with_change(simulate_hand(20000, seed=3), "clip", 0.3, axes=1)
+    with pytest.raises(spherecal.InsufficientDataError, match="saturated: 30 %"):
+        fit_stream(lambda: (heavy.raw[i:i + 3000] for i in range(0, 20000, 3000)))

@@ -7,7 +7,9 @@ takes, a few thousand of millions):
 
 1. keep a uniform random sample of at most 4000 readings (bottom-k of random keys) and, without
    the robust method, accumulate the moments right away;
-2. robust method: the high-breakdown screen (:mod:`spherecal.fit.screen`) on that sample gives
+2. robust method: readings at a rail of an axis found on that sample (:mod:`spherecal.fit.rails`)
+   are set aside in pass 2 and counted (a stuck logger's runs are not looked for in a stream); the
+   high-breakdown screen (:mod:`spherecal.fit.screen`) on that sample gives
    the robust ellipsoid and the rejection limit; the second pass skips the readings beyond it
    (counted as outliers). In the pass that sees the kept readings, accumulate the count, the mean
    and the 10 x 10 moment matrix of eq. (1) of :mod:`spherecal.fit.algebraic` about a provisional
@@ -26,13 +28,15 @@ The core then refines on the kept readings exactly as for an in-memory array.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Callable, Iterable
 
 import numpy as np
 
 from ..errors import InsufficientDataError
-from . import algebraic
+from . import algebraic, rails as rails_mod
 from . import screen as screen_mod
+from .coverage import AXIS_NAMES
 from .core import fit_prepared
 from .ladder import theta_from_ellipsoid
 from ..profiling import stage, stage_iter
@@ -207,6 +211,13 @@ class UniformSample:
             K, R, index = K[keep], R[keep], index[keep]
         self.keys, self.rows, self.index = K, R, index
 
+    def drop(self, mask: np.ndarray) -> None:
+        """Take out the readings of the sample that ``mask`` (over :meth:`ordered`'s order) marks."""
+        o = np.argsort(self.index, kind="stable")
+        keep = np.ones(len(o), dtype=bool)
+        keep[o[np.asarray(mask, dtype=bool)]] = False
+        self.keys, self.rows, self.index = self.keys[keep], self.rows[keep], self.index[keep]
+
     def ordered(self) -> np.ndarray:
         """The sample's readings in stream order (as the in-memory screen sees its readings): the
         same array whatever the blocks were. The keys are one random stream over the readings, so
@@ -243,7 +254,13 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata, first_row: int =
                 acc.add(b)
     sc = None
     rejected, n_rejected, n_dropped = [], 0, 0
+    found, n_sat, sat_rows, rail_counts = (), 0, [], []
     if robust:
+        if len(sample.rows) >= rails_mod.RAIL_MIN:  # rails found on the sample, set aside in pass 2
+            at, found = rails_mod.rails(sample.ordered())
+            rail_counts = [0] * len(found)
+            if found:
+                sample.drop(at)
         if len(sample.rows) >= screen_mod.MIN_READINGS:
             sc = screen_mod.screen(sample.ordered(), seed=seed, quick=False)
         if sc is not None and sc.centre is not None:
@@ -254,6 +271,17 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata, first_row: int =
         for b in stage_iter("pass 2 over the readings (screen, moments, spread sample)", make_blocks()):
             x = np.asarray(b, dtype=float)
             ok = usable_rows(x)
+            if found:  # readings at a rail: neither kept nor dropped as unusable, counted apart
+                hits = [ok & (x[:, AXIS_NAMES.index(r.axis)] == r.value) for r in found]
+                for k, h in enumerate(hits):
+                    rail_counts[k] += int(np.count_nonzero(h))
+                railed = np.logical_or.reduce(hits)
+                if railed.any():
+                    n_sat += int(np.count_nonzero(railed))
+                    if len(sat_rows) < MAX_REJECTED_ROWS:
+                        sat_rows.extend((np.flatnonzero(railed) + seen + first_row)[:MAX_REJECTED_ROWS - len(sat_rows)].tolist())
+                    n_dropped -= int(np.count_nonzero(railed))  # (counted below as not usable: they are not that)
+                    ok = ok & ~railed
             X = np.ascontiguousarray(x.T)  # columns: every step below runs over contiguous rows
             every = bool(ok.all())
             keep = ok.copy()
@@ -295,7 +323,7 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata, first_row: int =
         for b in stage_iter("pass 2 over the readings (spread sample)", make_blocks()):
             res.add(b)
     rows, index = res.result()
-    n_total = acc.n + acc.n_dropped + n_rejected
+    n_total = acc.n + acc.n_dropped + n_rejected + n_sat
     n_used = acc.n
     basis = "all samples"
     if len(rows) < n_used:
@@ -305,5 +333,7 @@ def _fit_stream(make_blocks, opts: FitOptions, start, metadata, first_row: int =
                     rejected=np.asarray(rejected, dtype=np.int64) + first_row,
                     start=(sc.centre, sc.matrix) if sc is not None and sc.centre is not None else None,
                     n_rejected=n_rejected, sample=sample.ordered() if robust and len(sample.rows) else None,
-                    sample_rows=np.sort(sample.index) + first_row if robust and len(sample.rows) else None)
+                    sample_rows=np.sort(sample.index) + first_row if robust and len(sample.rows) else None,
+                    n_saturated=n_sat, rails=tuple(replace(r, count=k) for r, k in zip(found, rail_counts)),
+                    rail_rows=np.asarray(sat_rows, dtype=np.int64) if found else None)
     return fit_prepared(prep, opts, start=start, metadata=metadata)
