@@ -281,7 +281,10 @@ def _ulog(path, *, swap_ids=True, change_at=None, comp=None, driver_calibrated=F
     for mid in (0, 1):
         raw = hb @ np.linalg.inv(SOFT).T + hard[mid]
         if comp is not None:
-            raw = raw - np.outer(current, comp[mid])  # interference the vehicle's COMP cancels (raw + p*comp)
+            # interference the vehicle's COMP cancels: PX4 Magnetometer::Correct adds power * COMP to the raw
+            # reading with power = battery_status.current_a * 0.001 (kA) for CAL_MAG_COMP_TYP 2
+            # (src/modules/sensors/vehicle_magnetometer/VehicleMagnetometer.cpp, Run)
+            raw = raw - np.outer(current * 0.001, comp[mid])
         raws.append(raw)
     truth["raw"] = raws
     for i, tt in enumerate(t):
@@ -329,10 +332,15 @@ def test_ulog_instance_matching_by_device_id_and_changed_parameters(tmp_path, ca
 
 
 def test_ulog_power_compensation_undone_and_kept(tmp_path):
-    comp = [np.array([0.004, -0.002, 0.003]), np.zeros(3)]
+    """PX4 ``calibration::Magnetometer::Correct`` (src/lib/sensor_calibration/Magnetometer.hpp):
+    ``S ((raw + power * COMP) - OFF)`` with ``power = battery_status.current_a * 0.001`` for
+    CAL_MAG_COMP_TYP 2 (src/modules/sensors/vehicle_magnetometer/VehicleMagnetometer.cpp, ``Run``):
+    CAL_MAGn_xCOMP is in gauss per kA. A vehicle that compensates 2.4 G/kA at 2-18 A (up to 43 mG)."""
+    comp = [np.array([2.4, -1.2, 1.8]), np.zeros(3)]
     path, truth = _ulog(tmp_path / "comp.ulg", comp=comp, swap_ids=False)
     s = logs.load(path, "ulog").select("magnetometer", 0)
-    assert s.compensation is not None
+    current = 10 + 8 * np.sin(2 * np.pi * (s.time - 2.0) / 13)  # the log's battery current, A (the log starts at 2 s)
+    assert np.allclose(s.compensation, np.outer(current * 0.001, comp[0]), atol=1e-4)
     import spherecal
 
     cal = spherecal.fit(s.for_fit(), sensor="magnetometer", units="gauss")

@@ -10,8 +10,9 @@ Raw topics (PX4 1.11 and later)
 
     with :math:`o` = CAL_MAGn_{X,Y,Z}OFF, :math:`S` symmetric from CAL_MAGn_{X,Y,Z}SCALE (diagonal)
     and CAL_MAGn_{X,Y,Z}ODIAG (xy, xz, yz), :math:`c` = CAL_MAGn_{X,Y,Z}COMP, :math:`p` the power
-    (throttle ``actuator_controls_0.control[3]`` or battery current, CAL_MAG_COMP_TYP 1/2/3, only
-    while armed) and :math:`R` the rotation (CAL_MAGn_ROT for an external magnetometer, the board
+    (``src/modules/sensors/vehicle_magnetometer/VehicleMagnetometer.cpp``, ``Run``: CAL_MAG_COMP_TYP 1
+    the throttle ``actuator_controls_0.control[3]`` (0..1); 2 and 3 the current of battery 0 or 1 *in kA*,
+    ``battery_status.current_a * 0.001``, CAL_MAGn_xCOMP being in gauss per kA; 0 while disarmed) and :math:`R` the rotation (CAL_MAGn_ROT for an external magnetometer, the board
     rotation SENS_BOARD_ROT for an internal one, both after the level trims SENS_BOARD_{X,Y,Z}_OFF).
     Accelerometer (``Accelerometer.hpp``): :math:`a = R\,((r - o) \odot s)` with CAL_ACCn_*OFF and
     *SCALE. The calibration slot ``n`` is the one whose CAL_MAGn_ID (CAL_ACCn_ID) equals the
@@ -248,8 +249,8 @@ def load_ulog(path, params_file: ParamTimeline | None = None) -> LogContents:
     for mid, typ in ((0, 2), (1, 3)):
         if "battery_status" in have and mid in have["battery_status"]:
             b = have["battery_status"][mid].data
-            if "current_a" in b:
-                power[typ] = gated(np.asarray(b["timestamp"], float) * 1e-6, np.asarray(b["current_a"], float))
+            if "current_a" in b:  # the power of types 2 and 3 is the current in kA (VehicleMagnetometer::Run)
+                power[typ] = gated(np.asarray(b["timestamp"], float) * 1e-6, np.asarray(b["current_a"], float) * 1e-3)
                 if mid == 0:
                     current = (np.asarray(b["timestamp"], float) * 1e-6, np.asarray(b["current_a"], float))
     series, refused, sources, motion, notes = {}, {}, [], [], []
