@@ -50,7 +50,7 @@ def body_specific_force(R):
 
 # ---------------------------------------------------------------- DataFlash
 _DF = {"B": "B", "b": "b", "h": "h", "H": "H", "i": "i", "I": "I", "f": "f", "d": "d", "Q": "Q", "q": "q",
-       "n": "4s", "N": "16s", "Z": "64s", "M": "B", "c": "h", "C": "H"}
+       "n": "4s", "N": "16s", "Z": "64s", "M": "B", "c": "h", "C": "H", "e": "i", "E": "I", "L": "i"}
 
 
 class DataFlash:
@@ -207,7 +207,8 @@ def compass_params(slot, ofs, dia=(1, 1, 1), odi=(0, 0, 0), mot=(0, 0, 0), scale
 
 
 def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed=0, compasses=None, params=None,
-                  param_changes=(), current=None, motct=0, parm=True, noise_mG=0.7, write_imu=True, still=False):
+                  param_changes=(), current=None, motct=0, parm=True, noise_mG=0.7, write_imu=True, still=False,
+                  throttle=None):
     """A synthetic ArduPilot DataFlash log and its truth.
 
     compasses: list of dicts with
@@ -215,6 +216,9 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
       'mount' (3, 3) native -> body rotation, 'mot_true' (3,) interference in mG/A (native frame),
       'params' the vehicle's COMPASS_* for that slot (compass_params), 'prio_slot' which slot it is.
     param_changes: (time_s, name, value) applied from that time on (written as PARM with TimeUS; style 4).
+    throttle: a function of time giving the throttle 0..1, logged as CTUN.ThO (style 4, float) or as
+      Copter 3.3's CTUN.ThrOut (int16 0..1000, ``ArduCopter/Log.pde`` log_Control_Tuning); with motct=1
+      'mot_true' is the interference per unit of throttle.
     Returns (path, truth) with truth['raw'][i] the raw readings in ArduPilot's sense at the MAG times.
     """
     rng = np.random.default_rng(seed)
@@ -229,6 +233,8 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
     tm = t[mi] + 0.5  # the log starts half a second after boot
     ti = t + 0.5
     amps = np.zeros(len(tm)) if current is None else np.asarray(current(tm), dtype=float)
+    thr = np.zeros(len(tm)) if throttle is None else np.asarray(throttle(tm), dtype=float)
+    driver = thr if motct == 1 else amps  # what the interference follows
     allp = {"AHRS_ORIENTATION": 0.0, "COMPASS_MOTCT": float(motct), "INS_ACCOFFS_X": 0.1, "INS_ACCOFFS_Y": -0.2,
             "INS_ACCOFFS_Z": 0.3, "INS_ACCSCAL_X": 1.01, "INS_ACCSCAL_Y": 0.99, "INS_ACCSCAL_Z": 1.0}
     for c in compasses:
@@ -252,6 +258,7 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
         df.define("BAT", "QBfff", "TimeUS,Inst,Volt,VoltR,Curr")
         df.define("ATT", "Qfff", "TimeUS,Roll,Pitch,Yaw")
         df.define("MSG", "QZ", "TimeUS,Message")
+        df.define("CTUN", "Qfff", "TimeUS,ThI,ABst,ThO")
         df.write("MSG", 0, "ArduCopter V4.5.7 (2a3dc4b7)")
     else:
         df.define("PARM", "Nf", "Name,Value")
@@ -262,6 +269,7 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
         df.define("CURR", "IhhhHfh", "TimeMS,Throttle,Volt,Curr,Vcc,CurrTot,Volt2")
         df.define("ATT", "IccccCCCC", "TimeMS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw")
         df.define("MSG", "Z", "Message")
+        df.define("CTUN", "Ihhhffecchh", "TimeMS,ThrIn,AngBst,ThrOut,DAlt,Alt,BarAlt,DSAlt,SAlt,DCRt,CRt")
         df.write("MSG", "APM:Copter V3.3-dev (ae3192b8)")
     if parm:
         for name, v in sorted(allp.items()):
@@ -277,7 +285,7 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
         slot = c.get("prio_slot", k)
         n = "" if slot == 0 else str(slot + 1)
         native = (hb[mi] @ c.get("mount", np.eye(3))) @ np.linalg.inv(c.get("soft", np.eye(3))).T
-        native = native + np.asarray(c.get("hard", np.zeros(3))) + np.outer(amps, c.get("mot_true", np.zeros(3)))
+        native = native + np.asarray(c.get("hard", np.zeros(3))) + np.outer(driver, c.get("mot_true", np.zeros(3)))
         native = native + rng.normal(0, noise_mG, native.shape)
         orient = value(f"COMPASS_ORIENT{n}", tm)
         Ro = np.stack([rotations.preset("ardupilot", int(o)) for o in orient])
@@ -288,7 +296,7 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
         mot = np.column_stack([value(f"COMPASS_MOT{n}_{a}", tm) for a in "XYZ"])
         scale = value(f"COMPASS_SCALE{n}", tm)
         scale = np.where((scale >= 1 / 1.5) & (scale <= 1.5), scale, 1.0) if new else np.ones(len(tm))
-        x = amps if motct == 2 else np.zeros(len(tm))
+        x = amps if motct == 2 else (np.round(thr * 1000) / 1000 if not new else thr) if motct == 1 else np.zeros(len(tm))
         motor = mot * x[:, None] * (value("COMPASS_MOTCT", tm) > 0)[:, None]
         f = np.empty_like(raw)
         for i in range(len(tm)):
@@ -331,9 +339,13 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
         else:
             if new:
                 df.write("BAT", us, 0, 16.0, 16.0, float(amps[b]))
+                if throttle is not None:
+                    df.write("CTUN", us, float(thr[b]), 0.0, float(thr[b]))
                 df.write("ATT", us, roll[b], pitch[b], yaw[b])
             else:
-                df.write("CURR", us // 1000, 0, 1600, int(round(amps[b] * 100)), 5000, 0.0, 0)
+                df.write("CURR", us // 1000, int(round(thr[b] * 1000)), 1600, int(round(amps[b] * 100)), 5000, 0.0, 0)
+                if throttle is not None:
+                    df.write("CTUN", us // 1000, 0, 0, int(round(thr[b] * 1000)), 0.0, 0.0, 0, 0, 0, 0, 0)
                 df.write("ATT", us // 1000, 0, int(round(roll[b] * 100)), 0, int(round(pitch[b] * 100)),
                          int(round(yaw[b] * 100)), int(round(yaw[b] * 100)), 0, 0)
     truth["acc_raw"] = acc_true

@@ -122,6 +122,34 @@ def test_motor_compensation_undone_and_kept(tmp_path, style):
         np.array([new[f"COMPASS_OFS_{a}"] for a in "XYZ"]) + HARD).max()
 
 
+@pytest.mark.parametrize("style", ["4", "3"])
+def test_throttle_motor_compensation_in_each_firmware_unit(tmp_path, style):
+    """COMPASS_MOTCT = 1: ``Compass::set_throttle`` takes the throttle in 0..1. Copter 3.3 logged it as
+    ``CTUN.ThrOut``, ``int16_t throttle_out = g.rc_3.servo_out`` in 0..1000 (``ArduCopter/Log.pde``,
+    ``log_Control_Tuning``, FMT "Ihhhffecchh"); 4.x as the float ``CTUN.ThO`` in 0..1. The vehicle's
+    correction is ``AP_Compass_Backend::correct_field``: the motor term after DIA/ODI from 3.6 on, before
+    it in 3.5 and older (eqs. 1 and 2 of :mod:`spherecal.io.logs.ardupilot`)."""
+    k = np.array([40.0, -25.0, 60.0])  # mG the compass sees at full throttle
+    D = ap_matrix((1.02, 0.98, 1.0), (0.01, 0, -0.01))
+    mot = -D @ k if style == "4" else -k
+    comp = [_one(mot_true=k, params=compass_params(0, ofs=(-100, 70, -30), dia=(1.02, 0.98, 1.0),
+                                                   odi=(0.01, 0, -0.01), mot=mot, dev_id=97539))]
+
+    def throttle(t):
+        return 0.45 + 0.3 * np.sin(2 * np.pi * t / 11.0)
+
+    path, truth = ardupilot_log(tmp_path / "thr.bin", style=style, compasses=comp, seconds=60, throttle=throttle,
+                                motct=1)
+    contents = logs.load(path, "dataflash")
+    assert 0.14 < contents.throttle[1].min() and contents.throttle[1].max() < 0.76  # 0..1 in both generations
+    s = contents.select("magnetometer", 0)
+    assert np.abs(s.xyz - truth["raw"][0]).max() < 1.0
+    thr = np.interp(s.time, contents.throttle[0], contents.throttle[1])
+    assert np.allclose(s.compensation, -np.outer(thr, k), atol=0.6)  # the vehicle cancels what the compass sees
+    src = next(x for x in contents.sources if x.sensor == "throttle")
+    assert ("0..1000" in src.logged) == (style == "3")
+
+
 def test_instance_matched_by_device_id(tmp_path, capsys):
     # firmware 4.x logs compasses in priority order: MAG I=0 is the compass whose COMPASS_DEV_ID2 equals
     # COMPASS_PRIO1_ID, so its parameters are COMPASS_OFS2

@@ -101,6 +101,39 @@ def motor_after_matrix(version, params: ParamTimeline) -> tuple[bool, str]:
     return False, "no firmware version and no COMPASS_PMOT parameters (taken as firmware 3.5 or older)"
 
 
+def ctun_throttle_scale(version, field_type: str | None, values) -> tuple[float, str]:
+    """The factor that brings ``CTUN.ThO`` (``ThrOut`` up to Copter 3.3) to the 0..1 throttle the
+    compass's motor compensation takes (``Compass::set_throttle``), and why.
+
+    Copter 3.3 and older logged ``throttle_out = g.rc_3.servo_out`` as an ``int16_t`` in 0..1000
+    (``ArduCopter/Log.pde``, ``log_Control_Tuning``, FMT ``"Ihhhffecchh"``, field ``ThrOut``); 3.4 and
+    later a ``float`` in 0..1
+    (``motors.get_throttle()``). The log's own FMT type of the field decides; then the firmware
+    version; then the values (a largest value above 1.5 cannot be a 0..1 throttle)."""
+    if field_type is not None:
+        if field_type in "bBhHiI":
+            return 1e-3, f"the log's FMT stores it as an integer ({field_type!r})"
+        return 1.0, f"the log's FMT stores it as a float ({field_type!r})"
+    if version is not None:
+        return (1e-3, f"firmware {version[0]}.{version[1]}") if version <= (3, 3) else (1.0, "")
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if len(v) and float(np.abs(v).max()) > 1.5:
+        return 1e-3, f"its largest value is {float(np.abs(v).max()):.4g}"
+    return 1.0, ""
+
+
+def _field_type(log, message: str, field: str) -> str | None:
+    """The FMT type character of ``message.field`` in a pymavlink DataFlash reader, or None."""
+    for fmt in getattr(log, "formats", {}).values():
+        if getattr(fmt, "name", None) == message and field in getattr(fmt, "columns", []):
+            try:
+                return str(fmt.format[fmt.columns.index(field)])
+            except (IndexError, TypeError):
+                return None
+    return None
+
+
 def board_rotation(params: ParamTimeline, times) -> tuple[np.ndarray | None, str | None]:
     """Per-reading AHRS_ORIENTATION matrices, or (None, reason)."""
     return _orientation_matrices(params, "AHRS_ORIENTATION", times, custom=("AHRS_CUSTOM_ROLL", "AHRS_CUSTOM_PIT",
@@ -300,6 +333,7 @@ def load_dataflash(path, params_file: ParamTimeline | None = None) -> LogContent
     mags, imus, curr, bat, ctun, att = {}, {}, [], [], [], []
     counts: dict[str, int] = {}
     firmware = None
+    ctun_field = "ThO"
     t_last = -math.inf
     with contextlib.redirect_stdout(noise):
         try:
@@ -339,8 +373,9 @@ def load_dataflash(path, params_file: ParamTimeline | None = None) -> LogContent
             elif name == "BAT" and t is not None and "Curr" in d:  # firmware 4.x: amps, Inst 0 is the primary
                 if int(d.get("Inst", d.get("Instance", 0)) or 0) == 0:
                     bat.append((t, d["Curr"]))
-            elif name == "CTUN" and t is not None and "ThO" in d:
-                ctun.append((t, d["ThO"]))
+            elif name == "CTUN" and t is not None and ("ThO" in d or "ThrOut" in d):  # ThrOut: Copter 3.3 and older
+                ctun.append((t, d.get("ThO", d.get("ThrOut"))))
+                ctun_field = "ThO" if "ThO" in d else "ThrOut"
             elif name == "ATT" and t is not None:
                 att.append((t, d.get("Roll", np.nan), d.get("Pitch", np.nan), d.get("Yaw", np.nan)))
             elif name == "MSG" and firmware is None:
@@ -368,14 +403,16 @@ def load_dataflash(path, params_file: ParamTimeline | None = None) -> LogContent
     elif curr:
         a = np.array(curr, dtype=float)
         current = (a[:, 0], a[:, 1])
-    throttle = None
+    throttle, thr_logged = None, "as logged"
     if ctun:
         a = np.array(ctun, dtype=float)
-        throttle = (a[:, 0], a[:, 1])
+        per, why_thr = ctun_throttle_scale(parse_version(firmware), _field_type(log, "CTUN", ctun_field), a[:, 1])
+        throttle = (a[:, 0], a[:, 1] * per)
+        thr_logged = f"CTUN.{ctun_field} in 0..1000 ({why_thr}), divided by 1000" if per != 1.0 else "as logged"
     elif curr:
         a = np.array(curr, dtype=float)
         if np.isfinite(a[:, 2]).any():
-            throttle = (a[:, 0], a[:, 2])
+            throttle, thr_logged = (a[:, 0], a[:, 2]), "0..1000, divided by 1000"
     attitude = None
     if att:
         a = np.array(att, dtype=float)
@@ -434,7 +471,8 @@ def load_dataflash(path, params_file: ParamTimeline | None = None) -> LogContent
         if ser is not None:
             rate, dur = rate_and_duration(ser[0])
             nm = {"attitude": "ATT", "current": "BAT" if bat else "CURR", "throttle": "CTUN" if ctun else "CURR"}[label]
-            sources.append(Source(label, None, nm, len(ser[0]), rate, dur, unit, "as logged", "used for "
+            sources.append(Source(label, None, nm, len(ser[0]), rate, dur, unit,
+                                  thr_logged if label == "throttle" else "as logged", "used for "
                                   + {"attitude": "tilt-compensated headings", "current": "motor compensation and the "
                                      "compass comparison", "throttle": "motor compensation"}[label]))
     if not mags and not imus:

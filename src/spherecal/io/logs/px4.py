@@ -12,8 +12,9 @@ Raw topics (PX4 1.11 and later)
     and CAL_MAGn_{X,Y,Z}ODIAG (xy, xz, yz), :math:`c` = CAL_MAGn_{X,Y,Z}COMP, :math:`p` the power
     (``src/modules/sensors/vehicle_magnetometer/VehicleMagnetometer.cpp``, ``Run``: CAL_MAG_COMP_TYP 1
     the throttle ``actuator_controls_0.control[3]`` (0..1); 2 and 3 the current of battery 0 or 1 *in kA*,
-    ``battery_status.current_a * 0.001``, CAL_MAGn_xCOMP being in gauss per kA; 0 while disarmed) and :math:`R` the rotation (CAL_MAGn_ROT for an external magnetometer, the board
-    rotation SENS_BOARD_ROT for an internal one, both after the level trims SENS_BOARD_{X,Y,Z}_OFF).
+    ``battery_status.current_a * 0.001``, CAL_MAGn_xCOMP being in gauss per kA; 0 while disarmed) and
+    :math:`R` the rotation (CAL_MAGn_ROT for an external magnetometer, the board rotation SENS_BOARD_ROT
+    for an internal one, both after the level trims SENS_BOARD_{X,Y,Z}_OFF).
     Accelerometer (``Accelerometer.hpp``): :math:`a = R\,((r - o) \odot s)` with CAL_ACCn_*OFF and
     *SCALE. The calibration slot ``n`` is the one whose CAL_MAGn_ID (CAL_ACCn_ID) equals the
     topic's ``device_id`` (``FindCalibrationIndex``, ``src/lib/sensor_calibration/Utilities.cpp``).
