@@ -113,7 +113,21 @@ def test_motor_compensation_undone_and_kept(tmp_path, style):
     text = out.read_text()
     new = _param_file(text)
     assert np.allclose([new[f"COMPASS_OFS_{a}"] for a in "XYZ"], -HARD, atol=2.5)
-    assert not any(n.startswith("COMPASS_MOT") for n in new) and "left as they are" in text
+    if style == "3":  # 3.5 and older add COMPASS_MOT before the matrix: it stays right whatever the matrix
+        assert not any(n.startswith("COMPASS_MOT") for n in new) and "left as they are" in text
+        assert "COMPASS_SCALE" not in new and "firmware 3.5 and older" in text
+    else:  # 3.6+ add it after the matrix (AP_Compass_Backend::correct_field): rewritten for the new one
+        M_new = ap_matrix([new[f"COMPASS_DIA_{a}"] for a in "XYZ"], [new[f"COMPASS_ODI_{a}"] for a in "XYZ"])
+        mot_new = np.array([new[f"COMPASS_MOT_{a}"] for a in "XYZ"])
+        assert np.allclose(mot_new, M_new @ np.linalg.solve(D, mot), atol=1e-5)
+        # ArduPilot's own formula on the raw readings: mag += ofs; mag *= scale; mag = MAT mag; mag += MOT x
+        x = current(s.time)
+        f = (s.xyz + [new[f"COMPASS_OFS_{a}"] for a in "XYZ"]) * new["COMPASS_SCALE"] @ M_new.T + np.outer(x, mot_new)
+        r = np.linalg.norm(f, axis=1)
+        assert np.std(r) / np.mean(r) < 0.004  # the noise (0.7 mG of ~500); the old MOT would leave the current's trace
+        stale = (s.xyz + [new[f"COMPASS_OFS_{a}"] for a in "XYZ"]) @ M_new.T + np.outer(x, mot)
+        rs = np.linalg.norm(stale, axis=1)
+        assert np.abs(r - rs).max() > 0.3
     # the raw readings still carry the interference: a fit that ignored the compensation would be off
     import spherecal
 

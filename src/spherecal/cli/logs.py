@@ -200,6 +200,7 @@ def vehicle_comparison(series, cal, contents):
             "current_calibration": {"offset": [float(v) for v in ofs], "matrix": np.asarray(mat).tolist(),
                                     "units": series.units},
             "compensation_kept": bool(series.compensation is not None), "orientation": vc.orientation,
+            "motor_after_matrix": series.metadata.get("motor_after_matrix"), "firmware": contents.firmware,
             "external": vc.external, "comparison": cmp.to_dict()}
 
 

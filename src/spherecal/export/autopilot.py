@@ -42,7 +42,7 @@ import numpy as np
 from ..calibration import Calibration
 from ..errors import InputError
 from ..units import G0, MAGNETIC, factor, physical
-from .common import build, describe, num, symmetric_part
+from .common import build, check_float32, describe, num, symmetric_part
 
 # sensor instances each target has parameters for, counted from 0 like the logs: ArduPilot
 # COMPASS_OFS, _OFS2, _OFS3 and INS_ACC, INS_ACC2, INS_ACC3 (0-2); PX4 CAL_MAG0..3 and CAL_ACC0..3 (0-3)
@@ -206,6 +206,19 @@ def motor_term(cal: Calibration, warnings: list) -> tuple[str | None, np.ndarray
     return kind, per, offset
 
 
+def _check_rows(fmt: str, rows) -> None:
+    """Every written number within the target's 32-bit float, compared within its kind."""
+    def kind(name):
+        for key, words in (("offset", ("OFS", "OFF")), ("matrix", ("DIA", "ODI", "SCAL")), ("motor", ("MOT", "COMP"))):
+            if any(w in name for w in words):
+                return key
+        return name
+    groups: dict = {}
+    for name, v in rows:
+        groups.setdefault(kind(name), []).append((name, v))
+    check_float32(fmt, groups.items())
+
+
 def write_ardupilot(cal: Calibration, instance=None, **_):
     slot, veh, _dev = resolve_slot(cal, "ardupilot", instance)
     warn = []
@@ -231,26 +244,53 @@ def write_ardupilot(cal: Calibration, instance=None, **_):
         warn += w
         S = _matrix(cal, warn) * (kc / k)
         kind, per, offset = motor_term(cal, warn)
-        head.append(f"# compass instance {slot} (0-based, COMPASS_OFS{n}): corrected = MAT * (COMPASS_SCALE{n} * "
-                    f"(raw + COMPASS_OFS{n})), MAT from DIA{n} (diagonal) and ODI{n} (xy, xz, yz), milligauss")
+        after = (veh or {}).get("motor_after_matrix") if (veh or {}).get("autopilot") == "ardupilot" else None
+        old_fw = after is False  # the log's firmware is 3.5 or older (eq. 2 of spherecal.io.logs.ardupilot)
+        fw = (veh or {}).get("firmware") or "the log's firmware"
+        if old_fw:
+            head.append(f"# compass instance {slot} (0-based, COMPASS_OFS{n}), firmware 3.5 and older ({fw}): "
+                        f"corrected = MAT * (raw + COMPASS_OFS{n} + COMPASS_MOT{n} * x), MAT from DIA{n} (diagonal) and "
+                        f"ODI{n} (xy, xz, yz), milligauss; no COMPASS_SCALE{n}")
+        else:
+            head.append(f"# compass instance {slot} (0-based, COMPASS_OFS{n}), firmware 3.6 and later: corrected = MAT * "
+                        f"(COMPASS_SCALE{n} * (raw + COMPASS_OFS{n})) + COMPASS_MOT{n} * x, MAT from DIA{n} (diagonal) "
+                        f"and ODI{n} (xy, xz, yz), milligauss")
         rows = [(f"COMPASS_OFS{n}_{a}", -offset[i] * k) for i, a in enumerate("XYZ")]
         rows += [(f"COMPASS_DIA{n}_{a}", S[i, i]) for i, a in enumerate("XYZ")]
         rows += [(f"COMPASS_ODI{n}_X", S[0, 1]), (f"COMPASS_ODI{n}_Y", S[0, 2]), (f"COMPASS_ODI{n}_Z", S[1, 2])]
-        if not vparams or f"COMPASS_SCALE{n}" in vparams or any(k_.startswith("COMPASS_PMOT") for k_ in vparams):
+        if after or (after is None and (not vparams or f"COMPASS_SCALE{n}" in vparams
+                                        or any(k_.startswith("COMPASS_PMOT") for k_ in vparams))):
             rows.append((f"COMPASS_SCALE{n}", 1.0))
+        kept = [vparams.get(f"COMPASS_MOT{n}_{a}") for a in "XYZ"]
         if kind is not None:
-            mot = -S @ (per * k)  # mG per A (per full throttle)
+            # the motor term in raw units per A (per full throttle): 3.5 and older add it before MAT, 3.6+ after
+            mot = -(per * k) if old_fw else -S @ (per * k)
             unit = "A" if kind == "current" else "unit of throttle (0..1)"
-            head.append(f"# motor compensation: corrected += COMPASS_MOT{n} * {kind} (COMPASS_MOTCT "
-                        f"{2 if kind == 'current' else 1}), milligauss per {unit}")
+            head.append(f"# motor compensation: COMPASS_MOT{n} * {kind} (COMPASS_MOTCT {2 if kind == 'current' else 1}) "
+                        f"added {'before' if old_fw else 'after'} MAT, milligauss per {unit}")
             rows.append(("COMPASS_MOTCT", 2 if kind == "current" else 1))
             rows += [(f"COMPASS_MOT{n}_{a}", mot[i]) for i, a in enumerate("XYZ")]
+            if after is None:
+                alt = -(per * k)
+                head.append(f"# firmware 3.5 and older add the motor term before MAT (and have no COMPASS_SCALE{n}): "
+                            "there COMPASS_MOT" + n + "_X/Y/Z = " + ", ".join(num(v) for v in alt))
             if np.abs(mot).max() > MOT_LIMIT_MG:
                 warn.append(f"the motor compensation ({np.abs(mot).max():.4g} mG per {unit}) exceeds what ArduPilot holds "
                             f"(COMPASS_MOT range +-{MOT_LIMIT_MG:g}): move the compass away from the power wiring")
-        elif any(k_.startswith(f"COMPASS_MOT{n}_") and v for k_, v in vparams.items()):
-            head.append(f"# COMPASS_MOT{n}_* and COMPASS_MOTCT are left as they are (the fit kept the vehicle's motor "
-                        "compensation)")
+        elif all(v is not None for v in kept) and any(kept):
+            if after:
+                # 3.6+ adds COMPASS_MOT after MAT: the compensation the fit kept, MAT_old^-1 MOT in raw units, needs
+                # MOT' = MAT_new MAT_old^-1 MOT with the new matrix (AP_Compass_Backend::correct_field)
+                cur = np.asarray(((veh or {}).get("current_calibration") or {}).get("matrix"), dtype=float)
+                mot = S @ np.linalg.solve(cur, np.asarray(kept, dtype=float))
+                rows += [(f"COMPASS_MOT{n}_{a}", mot[i]) for i, a in enumerate("XYZ")]
+                head.append(f"# COMPASS_MOT{n}_* rewritten for the new matrix: firmware 3.6+ adds it after MAT, so the "
+                            "motor compensation the fit kept is MAT_new * MAT_vehicle^-1 * COMPASS_MOT (COMPASS_MOTCT "
+                            "left as it is)")
+            else:
+                head.append(f"# COMPASS_MOT{n}_* and COMPASS_MOTCT are left as they are (the fit kept the vehicle's "
+                            "motor compensation, which firmware 3.5 and older add before MAT)")
+    _check_rows("ardupilot", rows)
     head += _change_lines(rows, veh)
     head += [f"# {ln}" for ln in ((cal.metadata or {}).get("orientation") or {}).get("advice", [])]
     head += [f"# warning: {w}" for w in warn]
@@ -341,6 +381,7 @@ def write_px4(cal: Calibration, instance=None, **_):
             rows += [(f"{p}{a}COMP", comp[i]) for i, a in enumerate("XYZ")]
         elif any(k_.endswith("COMP") and v for k_, v in ((veh or {}).get("parameters") or {}).items()):
             head.append(f"# {p}XCOMP/YCOMP/ZCOMP are left as they are (the fit kept the vehicle's power compensation)")
+    _check_rows("px4", rows)
     head += _change_lines(rows, veh)
     if dev is not None:
         head.append(f"# slot {slot} is the one whose {p}ID equals the sensor's device id {dev}")

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..calibration import Calibration
 from ..errors import InputError
-from .common import build, describe, num, numbers
+from .common import build, check_float32, describe, num, numbers
 
 
 def _ident(name: str) -> str:
@@ -31,7 +31,10 @@ def c_float(v: float) -> str:
     return t + "f"
 
 
-def _arrays(cal, prefix, const="static const float"):
+def _arrays(cal, prefix, const="static const float", fmt="c"):
+    check_float32(fmt, [("offset", [(f"{prefix}_offset[{i}]", v) for i, v in enumerate(cal.offset)]),
+                        ("matrix", [(f"{prefix}_matrix[{i}][{j}]", cal.matrix[i][j]) for i in range(3) for j in range(3)]),
+                        ("field", [(f"{prefix}_field", cal.field)])])
     off = ", ".join(c_float(x) for x in cal.offset)
     rows = ",\n    ".join("{" + ", ".join(c_float(x) for x in r) + "}" for r in cal.matrix)
     return [f"{const} {prefix}_offset[3] = {{{off}}};",
@@ -59,7 +62,7 @@ def write_arduino(cal: Calibration, name: str = "spherecal", **_):
     p = _ident(name)
     lines = [f"// {ln}" for ln in describe(cal)]
     lines += [f"// paste into your sketch; spherecalApply(raw, out) gives out = {p}_matrix * (raw - {p}_offset)", ""]
-    lines += _arrays(cal, p, const="const float")
+    lines += _arrays(cal, p, const="const float", fmt="arduino")
     lines += ["", "void spherecalApply(const float raw[3], float out[3]) {",
               "  float d[3];",
               f"  for (int i = 0; i < 3; i++) d[i] = raw[i] - {p}_offset[i];",

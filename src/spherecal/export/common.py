@@ -64,3 +64,41 @@ def build(offset, matrix, field, template: Calibration | None, **kw) -> Calibrat
         return Calibration(offset, matrix, field, **base)
     except InputError as exc:
         raise InputError(f"convert: the numbers read do not form a calibration ({exc})") from exc
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # 3.4028235e38
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)  # 1.1754944e-38, the smallest normal float32
+NUMBER_TYPES = {"c": "32-bit float (C float)", "arduino": "32-bit float (C float)",
+                "ardupilot": "32-bit float (AP_Float)", "px4": "32-bit float (PX4 float parameter)"}
+
+
+def check_float32(fmt: str, values) -> None:
+    """Refuse numbers a 32-bit float target cannot hold: beyond :data:`FLOAT32_MAX` they become
+    inf on the target; a value that is not negligible beside the others of its group (a millionth of
+    the largest) but below the smallest normal float32 flushes to zero or loses its digits.
+
+    Parameters
+    ----------
+    fmt : str
+        The target (a key of :data:`NUMBER_TYPES`).
+    values : iterable of (str, iterable of (str, float))
+        Groups of (name, value): a group holds numbers of one kind (offsets, matrix entries).
+
+    Raises
+    ------
+    InputError
+        A number out of the target's range, naming it, its value and the range (exit 2).
+    """
+    kind = NUMBER_TYPES.get(fmt, "32-bit float")
+    for _group, items in values:
+        items = [(n, float(v)) for n, v in items]
+        big = max((abs(v) for _, v in items if np.isfinite(v)), default=0.0)
+        for name, v in items:
+            if not np.isfinite(v) or abs(v) > FLOAT32_MAX:
+                raise InputError(f"to {fmt}: {name} = {v:.6g} is beyond what the target stores (a {kind}, at most "
+                                 f"{FLOAT32_MAX:.6g} in size; it would read inf): nothing written. Is this a calibration "
+                                 "of these units? Check it with spherecal apply, or fit the recording again")
+            if v != 0.0 and abs(v) < FLOAT32_TINY and abs(v) > 1e-6 * big:
+                raise InputError(f"to {fmt}: {name} = {v:.6g} is below the smallest normal {kind} ({FLOAT32_TINY:.6g}): "
+                                 "the target would flush it to zero or keep only some of its digits; nothing written. "
+                                 "Export in a larger unit, or check the calibration")

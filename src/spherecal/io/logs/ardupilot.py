@@ -562,7 +562,9 @@ def _compass_series(a, inst, name, params, have_params, current, throttle, after
         comp = np.linalg.solve(vc.matrix, vc.added[:, :, None])[:, :, 0]
         notes.append(f"{name}: the vehicle's motor compensation (COMPASS_MOT, COMPASS_MOTCT = "
                      f"{int(params.get('COMPASS_MOTCT', 0))}) is kept: it is applied to the raw readings before the fit "
-                     "and the exported parameters leave COMPASS_MOT as it is")
+                     + ("and the exported COMPASS_MOT is the same compensation through the new matrix (firmware 3.6+ "
+                        "adds it after DIA/ODI)" if after else
+                        "and the exported parameters leave COMPASS_MOT as it is (added before DIA/ODI)"))
     how = (f"{name}.MagX is the corrected field; undone with {N['OFS_X'][:-2]}/DIA/ODI"
            + ("/SCALE" if after else "") + (", MOT" if comp is not None else "")
            + f" (eq. {'1' if after else '2'}: {why_order}; slot from {slot_how})")

@@ -166,7 +166,7 @@ def load_tlog(path, params_file: ParamTimeline | None = None) -> LogContents:
                                     f"{why_order}; slot from {slot_how})", vehicle=vc, compensation=comp,
                                     device_id=None if params.get(N["DEV_ID"]) is None else int(params.get(N["DEV_ID"])),
                                     frame="vehicle frame (COMPASS_ORIENT/AHRS_ORIENTATION applied)",
-                                    notes=tuple(vnotes), metadata={"slot": slot})
+                                    notes=tuple(vnotes), metadata={"slot": slot, "motor_after_matrix": after})
             status = series[key].how
         except CorrectionUnknown as exc:
             refused[key] = (f"{name} holds the compass field after the autopilot's own correction ({COMPASS_SOURCE}) "
