@@ -59,7 +59,7 @@ def test_all_instances_outputs(tmp_path, capsys):
     assert main(["fit", str(path), "--all-instances", "--no-orientation", "-o", str(tmp_path / "cal.json")]) == 2
     assert "{instance}" in capsys.readouterr().err
     assert main(["fit", str(path), "--all-instances", "--no-orientation", "-o", str(tmp_path / "cal-{instance}.json"),
-                 "-o", str(tmp_path / "all.param")]) == 0
+                 "-o", str(tmp_path / "all.param"), "--force"]) == 0
     out = capsys.readouterr().out
     assert "==== how the compasses agree" in out and "prefer compass" in out
     assert (tmp_path / "cal-0.json").exists() and (tmp_path / "cal-1.json").exists()

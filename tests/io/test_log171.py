@@ -70,8 +70,35 @@ def fit0(log171, tmp_path_factory):
     d = tmp_path_factory.mktemp("log171")
     out = d / "cal.json"
     par = d / "cal.param"
-    assert main(["fit", str(log171), "--sensor", "magnetometer", "-o", str(out), "-o", str(par), "--quiet"]) == 0
-    return json.loads(out.read_text()), par.read_text()
+    # the comparison says keep the vehicle's calibration (this flight covers too little of the sphere):
+    # parameters are written only with --force, and say so
+    assert main(["fit", str(log171), "--sensor", "magnetometer", "-o", str(out), "-o", str(par), "--quiet"]) == 3
+    assert not out.exists() and not par.exists()
+    assert main(["fit", str(log171), "--sensor", "magnetometer", "-o", str(out), "-o", str(par), "--quiet",
+                 "--force"]) == 0
+    text = par.read_text()
+    assert "# verdict of the comparison with the vehicle's current calibration: this-flight-only" in text
+    assert "written against that verdict" in text
+    return json.loads(out.read_text()), text
+
+
+def test_keep_verdict_refuses_parameters_without_force(log171, tmp_path, capsys):
+    par = tmp_path / "x.param"
+    assert main(["fit", str(log171), "--sensor", "magnetometer", "-o", str(par), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert not par.exists() and "says to keep it" in err and "--force" in err
+    js = tmp_path / "x.json"  # a JSON calibration alone is no parameter change: written, the verdict in it
+    assert main(["fit", str(log171), "--sensor", "magnetometer", "-o", str(js), "--quiet"]) == 0
+    assert json.loads(js.read_text())["metadata"]["vehicle"]["comparison"]["verdict"] == "this-flight-only"
+
+
+def test_report_of_a_log_shows_the_vehicle_comparison(log171, tmp_path):
+    pytest.importorskip("matplotlib")
+    page = tmp_path / "r.html"
+    assert main(["report", str(log171), "--sensor", "magnetometer", "-o", str(page), "--quiet"]) == 0
+    text = page.read_text()
+    assert "id='vehicle-verdict'" in text and "this-flight-only" in text
+    assert "verdict of the comparison with the vehicle&#x27;s current calibration" in text  # in the .param export
 
 
 def _params(text):
@@ -150,7 +177,12 @@ def test_inspect_lists_the_log(log171, capsys):
 
 def test_all_instances_prefers_the_external_compass(log171, tmp_path, capsys):
     out = tmp_path / "all.param"
-    assert main(["fit", str(log171), "--all-instances", "--no-orientation", "--json", "-o", str(out)]) == 0
+    # compass 0 is the only one calibrated, and its comparison says keep: nothing written without --force
+    assert main(["fit", str(log171), "--all-instances", "--no-orientation", "--json", "-o", str(out)]) == 3
+    cap = capsys.readouterr()
+    assert not out.exists() and "no compass calibrated is written" in cap.err and "--force" in cap.err
+    assert "--force writes it" in json.loads(cap.out)["compasses"][0]["not_written"]
+    assert main(["fit", str(log171), "--all-instances", "--no-orientation", "--json", "-o", str(out), "--force"]) == 0
     js = json.loads(capsys.readouterr().out)
     a = js["agreement"]
     assert a["preferred"] == "compass 0 (MAG)"

@@ -359,8 +359,13 @@ def recording_and_calibration(args: argparse.Namespace) -> tuple:
         rec = load_recording(args, sensor=args.sensor or cal.sensor)
         common.check_readings(rec.xyz, args.file)
     else:
+        from .logs import is_log, log_calibration
+
         status(f"reading and fitting {args.file}")
-        cal = fit_recording(args)
+        if is_log(args):  # as spherecal fit makes it: with the comparison with the vehicle's calibration
+            _series, cal = log_calibration(args)
+        else:
+            cal = fit_recording(args)
         rec = load_recording(args, sensor=args.sensor or cal.sensor)
     status.done()
     check_drawable(cal, rec.xyz, args)

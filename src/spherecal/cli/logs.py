@@ -28,6 +28,9 @@ def add_fit_options(p) -> None:
                         "disable")
     g.add_argument("--no-orientation", dest="orientation", action="store_false",
                    help="skip the mounting orientation estimate (magnetometer against the log's gyroscope)")
+    g.add_argument("--force", action="store_true",
+                   help="write autopilot parameters (.param, .params) even when the comparison with the vehicle's "
+                        "current calibration says to keep it")
     g.add_argument("--gyro-aided", action="store_true",
                    help="magnetometer: gyro-aided fit with the log's gyroscope (the IMU of the same instance, else the "
                         "first; spherecal.fit.gyro); with --covariates current and/or throttle, the log's CURR/BAT and "
@@ -219,6 +222,41 @@ def not_better(vehicle: dict | None) -> str | None:
     return None
 
 
+KEEP_VERDICTS = ("fine", "this-flight-only")  # the comparison's verdicts that say: keep the vehicle's calibration
+PARAMETER_FORMATS = ("ardupilot", "px4")
+
+
+def keep_current(vehicle: dict | None) -> str | None:
+    """The comparison's advice to keep the vehicle's current calibration (its summary), or None."""
+    if not vehicle:
+        return None
+    c = vehicle.get("comparison") or {}
+    return c.get("summary") if c.get("verdict") in KEEP_VERDICTS else None
+
+
+def calibrate_series(args, series, contents):
+    """One series fitted (:func:`fit_series`) with the comparison with the vehicle's current
+    calibration and the mounting orientation in its metadata (``vehicle``, ``orientation``)."""
+    cal = fit_series(args, series, contents)
+    extra = {}
+    v = vehicle_comparison(series, cal, contents)
+    if v is not None:
+        extra["vehicle"] = v
+    if series.sensor == "magnetometer" and getattr(args, "orientation", True):
+        o = orientation_report(series, cal, contents)
+        if o is not None:
+            extra["orientation"] = o
+    return cal.replace(metadata={**cal.metadata, **extra}) if extra else cal
+
+
+def log_calibration(args):
+    """(the series, its calibration) of ``args.file`` as ``spherecal fit`` makes it for a log
+    (``report`` and ``plot`` of a log use it, so that they show the vehicle comparison)."""
+    contents = io.load_log(args.file, format=getattr(args, "format", None), params=getattr(args, "params", None))
+    series = contents.select(args.sensor, getattr(args, "instance", None), getattr(args, "topic", None))
+    return series, calibrate_series(args, series, contents)
+
+
 def orientation_report(series, cal, contents):
     """The mounting orientation (metadata dict) or a dict with the reason it is undetermined."""
     from ..export.autopilot import orientation_advice
@@ -277,27 +315,6 @@ def orientation_report(series, cal, contents):
     return out
 
 
-def _vehicle_lines(v) -> list[str]:
-    c = v["comparison"]
-
-    def pct(x):
-        return "n/a" if x is None else f"{x:.2f} %"
-
-    def deg(x):
-        return "n/a" if x is None else f"{x:.2f} deg"
-
-    lines = [f"vehicle's current calibration ({v['autopilot']}, parameter slot {v['slot']}) beside the new one",
-             f"  |field| variation  current {pct(c['vehicle_variation_inliers_percent'])} (all readings "
-             f"{pct(c['vehicle_variation_percent'])}); new {pct(c['new_variation_percent'])} in-sample, "
-             f"{pct(c['new_variation_cv_percent'])} cross-validated"]
-    if c["heading_rms_deg"] is not None:
-        lines.append(f"  heading change     {deg(c['heading_rms_deg'])} RMS, {deg(c['heading_p95_deg'])} 95th percentile, "
-                     f"{deg(c['heading_max_deg'])} max, mean {c['heading_mean_deg']:+.2f} deg "
-                     f"(new - current, tilt from the {c['tilt']})")
-    lines.append(f"  verdict            {c['summary']}")
-    return lines
-
-
 def _write_exports(cal_list, outputs, stderr_lines):
     from ..export import export, format_for
     from ..export.autopilot import parameter_changes
@@ -336,7 +353,7 @@ def change_text(name: str, old: float | None, new: float) -> str:
 
 def cmd_fit_log(args) -> int:
     from ..export import format_for
-    from ..report.text import summary
+    from ..report.text import summary, vehicle_lines
 
     common.check_outputs(*[(o.replace("{instance}", "0"), "-o", format_for) for o in args.output or []],
                          inputs=[args.file])
@@ -349,21 +366,20 @@ def cmd_fit_log(args) -> int:
     rec = io.recording_of(series, args.file, contents.format, contents, args.instance)
     for n in rec.notes[len(contents.notes):]:
         common.note(n)
-    cal = fit_series(args, series, contents)
-    extra = {}
-    v = vehicle_comparison(series, cal, contents)
-    if v is not None:
-        extra["vehicle"] = v
-    if series.sensor == "magnetometer" and getattr(args, "orientation", True):
-        o = orientation_report(series, cal, contents)
-        if o is not None:
-            extra["orientation"] = o
-    if extra:
-        cal = cal.replace(metadata={**cal.metadata, **extra})
+    cal = calibrate_series(args, series, contents)
+    v = cal.metadata.get("vehicle")
+    extra = {k: cal.metadata[k] for k in ("vehicle", "orientation") if k in cal.metadata}
     why = not_better(v) if args.output and getattr(args, "checks", True) else None
     if why:
         raise InsufficientDataError(f"{args.file}: {why}; nothing written. Keep the current calibration, or write the "
                                     "new one anyway with --no-checks")
+    keep = keep_current(v)
+    params_out = [o for o in args.output or [] if format_for(o) in PARAMETER_FORMATS]
+    if keep and params_out and not getattr(args, "force", False):
+        raise InsufficientDataError(f"{args.file}: the comparison with the vehicle's current calibration says to keep "
+                                    f"it ({keep}); {', '.join(params_out)} not written, nor any other output. Keep the "
+                                    "vehicle's parameters, or write the new ones anyway with --force",
+                                    reasons=("keep",))
     notes = []
     _write_exports([cal], args.output, notes)
     if args.json:
@@ -375,7 +391,7 @@ def cmd_fit_log(args) -> int:
     print(f"\nraw readings: {series.how}")
     if "vehicle" in extra:
         print()
-        print("\n".join(_vehicle_lines(extra["vehicle"])))
+        print("\n".join(vehicle_lines(extra["vehicle"])))
     if "orientation" in extra:
         o = extra["orientation"]
         print("\nmounting orientation (magnetometer against the log's gyroscope and accelerometer)")
@@ -390,7 +406,7 @@ def cmd_fit_log(args) -> int:
 
 
 def _all_instances(args, contents) -> int:
-    from ..report.text import summary
+    from ..report.text import summary, vehicle_lines
     from ..sensors.compass import agreement
 
     if args.sensor == "accelerometer":
@@ -399,6 +415,9 @@ def _all_instances(args, contents) -> int:
     if not keys:
         raise InputError(f"{args.file}: no magnetometer readings in this log ({contents.listing()})")
     cals, reports, fields, times, kinds = [], [], {}, None, {}
+    from ..export import format_for
+
+    params_out = [o for o in args.output or [] if format_for(o) in PARAMETER_FORMATS]
     for key in keys:
         inst = key[1]
         label = f"compass {inst}"
@@ -410,19 +429,15 @@ def _all_instances(args, contents) -> int:
         entry = {"instance": inst, "label": label, "source": s.source, "device_id": s.device_id}
         cal = None
         try:
-            cal = fit_series(args, s, contents)
-            extra = {}
-            v = vehicle_comparison(s, cal, contents)
-            if v is not None:
-                extra["vehicle"] = v
-            if getattr(args, "orientation", True):
-                o = orientation_report(s, cal, contents)
-                if o is not None:
-                    extra["orientation"] = o
-            cal = cal.replace(metadata={**cal.metadata, **extra})
+            cal = calibrate_series(args, s, contents)
+            v = cal.metadata.get("vehicle")
             why = not_better(v) if getattr(args, "checks", True) else None
+            keep = keep_current(v)
             if why:
                 entry["not_written"] = why
+            elif keep and params_out and not getattr(args, "force", False):
+                entry["not_written"] = (f"the comparison with the vehicle's current calibration says to keep it ({keep}): "
+                                        "--force writes it")
             else:
                 cals.append(cal)
             entry["calibration"] = cal
@@ -469,7 +484,7 @@ def _all_instances(args, contents) -> int:
                 print(summary(c, source=f"{args.file} [{r['label']}]"))
                 if "vehicle" in c.metadata:
                     print()
-                    print("\n".join(_vehicle_lines(c.metadata["vehicle"])))
+                    print("\n".join(vehicle_lines(c.metadata["vehicle"])))
                 o = c.metadata.get("orientation")
                 if o:
                     print("\nmounting orientation")
@@ -477,6 +492,8 @@ def _all_instances(args, contents) -> int:
                                   else "\n  ".join(o["advice"])))
             else:
                 print(f"  not calibrated (exit {r['exit']}): {r['error']}")
+            if "not_written" in r and args.output:
+                print(f"  not written: {r['not_written']}")
             print()
         if agree is not None:
             print("==== how the compasses agree" + (" (with the vehicle's own calibration where no new one could be "
@@ -504,6 +521,11 @@ def _all_instances(args, contents) -> int:
         if notes:
             print("\n".join(notes))
     if not cals:
+        held = [r for r in reports if "not_written" in r]
+        if held and args.output:
+            print(f"spherecal fit: error: {args.file}: no compass calibrated is written, as the comparisons advise: "
+                  + "; ".join(f"{r['label']}: {r['not_written']}" for r in held), file=sys.stderr)
+            return 3
         worst = max((r.get("exit", 3) for r in reports), default=3)
         print(f"spherecal fit: error: no compass of {args.file} could be calibrated", file=sys.stderr)
         return worst

@@ -42,7 +42,7 @@ import numpy as np
 from ..calibration import Calibration
 from ..errors import InputError
 from ..units import G0, MAGNETIC, factor, physical
-from .common import build, check_float32, describe, num, symmetric_part
+from .common import build, check_float32, describe, num, safe, symmetric_part
 
 # sensor instances each target has parameters for, counted from 0 like the logs: ArduPilot
 # COMPASS_OFS, _OFS2, _OFS3 and INS_ACC, INS_ACC2, INS_ACC3 (0-2); PX4 CAL_MAG0..3 and CAL_ACC0..3 (0-3)
@@ -133,6 +133,20 @@ def resolve_slot(cal: Calibration, fmt: str, instance=None) -> tuple[int, dict |
     if isinstance(recorded, int) and recorded in INSTANCES[fmt]:
         return recorded, None, None
     return 0, None, None
+
+
+def verdict_lines(veh) -> list[str]:
+    """Comment lines of the comparison with the vehicle's current calibration (spherecal fit of a log)."""
+    c = (veh or {}).get("comparison") or {}
+    if not c.get("summary"):
+        return []
+    parts = str(c["summary"]).split("; ")
+    out = [f"# verdict of the comparison with the vehicle's current calibration: {safe(c.get('verdict'))}"]
+    out += [f"#   {safe(p)}" for p in parts]
+    if c.get("verdict") in ("fine", "this-flight-only", "neither"):
+        out.append("# this file was written against that verdict (--force or --no-checks): the vehicle's current "
+                   "calibration was judged the one to keep")
+    return out
 
 
 def _change_lines(rows, veh) -> list[str]:
@@ -291,6 +305,7 @@ def write_ardupilot(cal: Calibration, instance=None, **_):
                 head.append(f"# COMPASS_MOT{n}_* and COMPASS_MOTCT are left as they are (the fit kept the vehicle's "
                             "motor compensation, which firmware 3.5 and older add before MAT)")
     _check_rows("ardupilot", rows)
+    head += verdict_lines(veh)
     head += _change_lines(rows, veh)
     head += [f"# {ln}" for ln in ((cal.metadata or {}).get("orientation") or {}).get("advice", [])]
     head += [f"# warning: {w}" for w in warn]
@@ -382,6 +397,7 @@ def write_px4(cal: Calibration, instance=None, **_):
         elif any(k_.endswith("COMP") and v for k_, v in ((veh or {}).get("parameters") or {}).items()):
             head.append(f"# {p}XCOMP/YCOMP/ZCOMP are left as they are (the fit kept the vehicle's power compensation)")
     _check_rows("px4", rows)
+    head += verdict_lines(veh)
     head += _change_lines(rows, veh)
     if dev is not None:
         head.append(f"# slot {slot} is the one whose {p}ID equals the sensor's device id {dev}")

@@ -160,6 +160,16 @@ def build(raw: np.ndarray, cal: Calibration, *, source: dict | None = None, time
         parts.append("<table id='quality'>" + "".join(f"<tr><th>{k}</th><td>{v}</td></tr>" for k, v in rows) + "</table>")
         for hld in q.held:
             parts.append(f"<p class='meta'>held: {html.escape(hld)}</p>")
+    veh = cal.metadata.get("vehicle")
+    if isinstance(veh, dict) and isinstance(veh.get("comparison"), dict):
+        from .text import vehicle_lines
+
+        verdict = veh["comparison"].get("verdict")
+        keep = verdict in ("fine", "this-flight-only", "neither")
+        parts.append("<h2>The vehicle's current calibration</h2>")
+        parts.append(f"<div id='vehicle-verdict' class='{'warn' if keep else 'good'}'>verdict <b>{html.escape(str(verdict))}"
+                     f"</b>: {html.escape(str(veh['comparison'].get('summary', '')))}</div>")
+        parts.append("<pre id='vehicle'>" + html.escape("\n".join(vehicle_lines(veh))) + "</pre>")
     # figures
     parts.append("<h2>Figures</h2>")
     captions = {"clouds": "Before / after: the raw cloud on its fitted ellipsoid, the calibrated cloud on the sphere.",

@@ -130,3 +130,26 @@ def summary(cal: Calibration, source: str | None = None) -> str:
         lines.append("")
         lines.append("no warnings: the calibration is well determined by these readings")
     return "\n".join(lines)
+
+
+def vehicle_lines(v: dict) -> list[str]:
+    """The comparison with the vehicle's current calibration (``metadata["vehicle"]`` of a fit of a
+    flight log) as text lines."""
+    c = v["comparison"]
+
+    def pct(x):
+        return "n/a" if x is None else f"{x:.2f} %"
+
+    def deg(x):
+        return "n/a" if x is None else f"{x:.2f} deg"
+
+    lines = [f"vehicle's current calibration ({v['autopilot']}, parameter slot {v['slot']}) beside the new one",
+             f"  |field| variation  current {pct(c['vehicle_variation_inliers_percent'])} (all readings "
+             f"{pct(c['vehicle_variation_percent'])}); new {pct(c['new_variation_percent'])} in-sample, "
+             f"{pct(c['new_variation_cv_percent'])} cross-validated"]
+    if c["heading_rms_deg"] is not None:
+        lines.append(f"  heading change     {deg(c['heading_rms_deg'])} RMS, {deg(c['heading_p95_deg'])} 95th percentile, "
+                     f"{deg(c['heading_max_deg'])} max, mean {c['heading_mean_deg']:+.2f} deg "
+                     f"(new - current, tilt from the {c['tilt']})")
+    lines.append(f"  verdict            {c['summary']}")
+    return lines
