@@ -122,7 +122,7 @@ def test_motor_compensation_undone_and_kept(tmp_path, style):
         assert np.allclose(mot_new, M_new @ np.linalg.solve(D, mot), atol=1e-5)
         # ArduPilot's own formula on the raw readings: mag += ofs; mag *= scale; mag = MAT mag; mag += MOT x
         x = current(s.time)
-        f = (s.xyz + [new[f"COMPASS_OFS_{a}"] for a in "XYZ"]) * new["COMPASS_SCALE"] @ M_new.T + np.outer(x, mot_new)
+        f = (s.xyz + [new[f"COMPASS_OFS_{a}"] for a in "XYZ"]) * new.get("COMPASS_SCALE", 1.0) @ M_new.T + np.outer(x, mot_new)
         r = np.linalg.norm(f, axis=1)
         assert np.std(r) / np.mean(r) < 0.004  # the noise (0.7 mG of ~500); the old MOT would leave the current's trace
         stale = (s.xyz + [new[f"COMPASS_OFS_{a}"] for a in "XYZ"]) @ M_new.T + np.outer(x, mot)

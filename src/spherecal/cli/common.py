@@ -41,6 +41,12 @@ class Subparsers(Protocol):
 
 
 # ---------------------------------------------------------------- outputs
+def export_limits(args) -> str:
+    """``"warn"`` when ``--force`` or ``--no-checks`` lets an export through that its autopilot would
+    refuse (:mod:`spherecal.export.limits`), else ``"refuse"``."""
+    return "warn" if getattr(args, "force", False) or getattr(args, "checks", True) is False else "refuse"
+
+
 def check_outputs(*targets: tuple, inputs: Iterable = ()) -> None:
     """Validate output targets before anything is read or written.
 

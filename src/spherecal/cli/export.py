@@ -34,6 +34,10 @@ def add_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     p.add_argument("--instance", type=int, help=f"autopilot sensor instance, from 0 like fit --instance ({ranges}: "
                    "ArduPilot COMPASS_OFS, OFS2, OFS3; PX4 CAL_MAGn); default: the one the calibration was fitted on")
     p.add_argument("-o", "--output", help="output file (default: standard output)")
+    p.add_argument("--force", action="store_true",
+                   help="write autopilot parameters that the autopilot's own calibrator or pre-arm checks would "
+                        "refuse, or that the comparison with the vehicle's calibration advises against (the file "
+                        "says which)")
     p.set_defaults(run=run)
     return p
 
@@ -65,7 +69,14 @@ def run(args: argparse.Namespace) -> int:
     check_instance(args.to, args.instance)
     common.check_outputs((args.output, "-o"), inputs=[args.calibration])
     cal = Calibration.load(args.calibration)
-    opts = {"name": args.name}
+    keep = logs.keep_current(cal.metadata.get("vehicle"), args.to)
+    if keep and not args.force:
+        from ..errors import InsufficientDataError
+
+        raise InsufficientDataError(f"{args.calibration}: its comparison with the vehicle's current calibration says to "
+                                    f"keep that ({keep}); nothing written. Keep the vehicle's parameters, or write the "
+                                    "new ones anyway with --force", reasons=("keep",))
+    opts = {"name": args.name, "limits": common.export_limits(args)}
     if args.instance is not None:
         opts["instance"] = args.instance
     text, warns = export(cal, args.to, **opts)

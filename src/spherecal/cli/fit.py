@@ -79,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
     if args.segments:
         return run_segments(args)
     cal = fit_recording(args)
-    texts = [(out, format_for(out), *export(cal, format_for(out))) for out in args.output or []]
+    lim = common.export_limits(args)
+    texts = [(out, format_for(out), *export(cal, format_for(out), limits=lim)) for out in args.output or []]
     notes = []
     for out, fmt, text, warns in texts:  # every export is made before the first file is written
         common.write_output(out, text)
@@ -172,7 +173,8 @@ def run_segments(args: argparse.Namespace) -> int:
     texts = []
     for p in fitted:  # every export is made before the first file is written
         for out in args.output or []:
-            texts.append((part_path(out, p.part), format_for(out), *export(p.calibration, format_for(out))))
+            texts.append((part_path(out, p.part), format_for(out),
+                          *export(p.calibration, format_for(out), limits=common.export_limits(args))))
     for out, fmt_, text, warns in texts:
         common.write_output(out, text)
         notes.append(f"wrote {out} ({fmt_})" + "".join(f"\n  warning: {w}" for w in warns))

@@ -30,7 +30,8 @@ def add_fit_options(p) -> None:
                    help="skip the mounting orientation estimate (magnetometer against the log's gyroscope)")
     g.add_argument("--force", action="store_true",
                    help="write autopilot parameters (.param, .params) even when the comparison with the vehicle's "
-                        "current calibration says to keep it")
+                        "current calibration says to keep it, or the autopilot's own calibrator or pre-arm checks "
+                        "would refuse them (the file says which)")
     g.add_argument("--gyro-aided", action="store_true",
                    help="magnetometer: gyro-aided fit with the log's gyroscope (the IMU of the same instance, else the "
                         "first; spherecal.fit.gyro); with --covariates current and/or throttle, the log's CURR/BAT and "
@@ -226,9 +227,11 @@ KEEP_VERDICTS = ("fine", "this-flight-only")  # the comparison's verdicts that s
 PARAMETER_FORMATS = ("ardupilot", "px4")
 
 
-def keep_current(vehicle: dict | None) -> str | None:
-    """The comparison's advice to keep the vehicle's current calibration (its summary), or None."""
-    if not vehicle:
+def keep_current(vehicle: dict | None, fmt: str | None = None) -> str | None:
+    """The comparison's advice to keep the vehicle's current calibration (its summary), or None; with
+    ``fmt``, only for parameters of the vehicle's own autopilot (an export to another one replaces
+    nothing on this vehicle)."""
+    if not vehicle or (fmt is not None and vehicle.get("autopilot") != fmt):
         return None
     c = vehicle.get("comparison") or {}
     return c.get("summary") if c.get("verdict") in KEEP_VERDICTS else None
@@ -315,7 +318,7 @@ def orientation_report(series, cal, contents):
     return out
 
 
-def _write_exports(cal_list, outputs, stderr_lines):
+def _write_exports(cal_list, outputs, stderr_lines, limits="refuse"):
     from ..export import export, format_for
     from ..export.autopilot import parameter_changes
 
@@ -328,7 +331,7 @@ def _write_exports(cal_list, outputs, stderr_lines):
         if len(cal_list) > 1 and fmt in ("ardupilot", "px4"):
             parts, warns, changes = [], [], []
             for c in cal_list:
-                t, w = export(c, fmt)
+                t, w = export(c, fmt, limits=limits)
                 parts.append(t)
                 warns += w
                 changes += parameter_changes(c, t)
@@ -336,7 +339,7 @@ def _write_exports(cal_list, outputs, stderr_lines):
         else:
             for c in cal_list:
                 path = out.replace("{instance}", str((c.metadata.get("log") or {}).get("instance", 0)))
-                t, w = export(c, fmt)
+                t, w = export(c, fmt, limits=limits)
                 texts.append((path, fmt, t, w, parameter_changes(c, t) if fmt in ("ardupilot", "px4") else []))
     for path, fmt, text, warns, changes in texts:  # every export was made before the first file is written
         common.write_output(path, text)
@@ -373,15 +376,15 @@ def cmd_fit_log(args) -> int:
     if why:
         raise InsufficientDataError(f"{args.file}: {why}; nothing written. Keep the current calibration, or write the "
                                     "new one anyway with --no-checks")
+    params_out = [o for o in args.output or [] if keep_current(v, format_for(o))]
     keep = keep_current(v)
-    params_out = [o for o in args.output or [] if format_for(o) in PARAMETER_FORMATS]
     if keep and params_out and not getattr(args, "force", False):
         raise InsufficientDataError(f"{args.file}: the comparison with the vehicle's current calibration says to keep "
                                     f"it ({keep}); {', '.join(params_out)} not written, nor any other output. Keep the "
                                     "vehicle's parameters, or write the new ones anyway with --force",
                                     reasons=("keep",))
     notes = []
-    _write_exports([cal], args.output, notes)
+    _write_exports([cal], args.output, notes, common.export_limits(args))
     if args.json:
         print(json.dumps(cal.to_dict(), allow_nan=False))
         for n in notes:
@@ -417,7 +420,7 @@ def _all_instances(args, contents) -> int:
     cals, reports, fields, times, kinds = [], [], {}, None, {}
     from ..export import format_for
 
-    params_out = [o for o in args.output or [] if format_for(o) in PARAMETER_FORMATS]
+    params_out = [o for o in args.output or [] if format_for(o) in PARAMETER_FORMATS]  # held back below per compass
     for key in keys:
         inst = key[1]
         label = f"compass {inst}"
@@ -432,7 +435,7 @@ def _all_instances(args, contents) -> int:
             cal = calibrate_series(args, s, contents)
             v = cal.metadata.get("vehicle")
             why = not_better(v) if getattr(args, "checks", True) else None
-            keep = keep_current(v)
+            keep = next((keep_current(v, format_for(o)) for o in params_out if keep_current(v, format_for(o))), None)
             if why:
                 entry["not_written"] = why
             elif keep and params_out and not getattr(args, "force", False):
@@ -465,7 +468,7 @@ def _all_instances(args, contents) -> int:
         agree = agreement(fields, cur, kinds)
     notes = []
     if cals:
-        _write_exports(cals, args.output, notes)
+        _write_exports(cals, args.output, notes, common.export_limits(args))
     if args.json:
         out = {"compasses": [], "agreement": agree.to_dict() if agree else None}
         for r in reports:

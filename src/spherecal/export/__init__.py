@@ -21,7 +21,10 @@ csv         one row: offset, matrix (row-major), field, units
 Where a target cannot hold the calibration (ArduPilot's accelerometer has no cross-axis terms; both
 autopilots hold only a symmetric matrix, not the rotation of a joint alignment), the export keeps
 what it can, says so in the file and returns the warning; :func:`represented` gives the calibration
-the target will actually apply, so the remaining error can be measured.
+the target will actually apply, so the remaining error can be measured. Every number is checked
+against the target's number type (a 32-bit float for C, Arduino, ArduPilot and PX4), and an
+autopilot export against the limits of the autopilot's own calibrator and pre-arm checks
+(:mod:`spherecal.export.limits`).
 """
 
 from __future__ import annotations
@@ -62,7 +65,8 @@ def export(cal: Calibration, fmt: str, **options: Any) -> tuple[str, list[str]]:
         One of :data:`FORMATS` (the table in the module docstring gives each one's formula).
     **options
         ``name`` (identifier prefix of the C / Arduino code), ``instance`` (autopilot sensor
-        instance, from 0: :func:`check_instance`).
+        instance, from 0: :func:`check_instance`), ``limits`` (``"refuse"``, the default, or
+        ``"warn"``: what the autopilot would refuse, :mod:`spherecal.export.limits`).
 
     Returns
     -------
@@ -72,7 +76,11 @@ def export(cal: Calibration, fmt: str, **options: Any) -> tuple[str, list[str]]:
     Raises
     ------
     InputError
-        An unknown format or instance, or a calibration the target cannot take.
+        An unknown format or instance, a calibration the target cannot take, or a number beyond
+        the target's number type (a 32-bit float for C, Arduino and the autopilots; exit 2).
+    InsufficientDataError
+        A calibration the autopilot's own calibrator or pre-arm checks would refuse, with
+        ``limits="refuse"`` (exit 3; :mod:`spherecal.export.limits`).
 
     Examples
     --------
@@ -102,6 +110,7 @@ def represented(cal: Calibration, fmt: str, **options: Any) -> Calibration:
     Calibration
         The exported file read back, so the remaining error can be measured.
     """
+    options.setdefault("limits", "warn")  # what the target applies, whether or not the autopilot would accept it
     text, _ = export(cal, fmt, **options)
     return READERS[fmt](text, template=cal)
 

@@ -42,6 +42,7 @@ import numpy as np
 from ..calibration import Calibration
 from ..errors import InputError
 from ..units import G0, MAGNETIC, factor, physical
+from . import limits as autopilot_limits
 from .common import build, check_float32, describe, num, safe, symmetric_part
 
 # sensor instances each target has parameters for, counted from 0 like the logs: ArduPilot
@@ -233,9 +234,24 @@ def _check_rows(fmt: str, rows) -> None:
     check_float32(fmt, groups.items())
 
 
-def write_ardupilot(cal: Calibration, instance=None, **_):
+def field_known(cal: Calibration) -> bool:
+    """The fit was told the local field (``--field``, ``--location``): its matrix carries the gain to
+    it, rather than to the cloud's own radius."""
+    md = cal.metadata or {}
+    return "field_model" in md or (md.get("fit") or {}).get("gain_prior") is not None
+
+
+def _fitness(cal: Calibration, kc: float) -> float | None:
+    """The fit's RMS residual in the target's calibrated unit (ArduPilot's calibrator's fitness)."""
+    q = cal.quality
+    r = getattr(q, "residual_rms_percent", None) if q is not None else None
+    return None if r is None or not np.isfinite(r) else float(r) / 100.0 * float(cal.field) * kc
+
+
+def write_ardupilot(cal: Calibration, instance=None, limits: str = "refuse", **_):
     slot, veh, _dev = resolve_slot(cal, "ardupilot", instance)
     warn = []
+    findings = []
     n = "" if slot == 0 else str(slot + 1)
     head = [f"# {ln}" for ln in describe(cal)]
     vparams = (veh or {}).get("parameters") or {}
@@ -253,6 +269,7 @@ def write_ardupilot(cal: Calibration, instance=None, **_):
         head.append(f"# accelerometer instance {slot} (0-based): corrected = (raw - {p}OFFS) * {p}SCAL per axis, m/s^2")
         rows = [(f"{p}OFFS_{a}", cal.offset[i] * k) for i, a in enumerate("XYZ")]
         rows += [(f"{p}SCAL_{a}", M[i, i] * kc / k) for i, a in enumerate("XYZ")]
+        findings += autopilot_limits.ardupilot_accel([v for _, v in rows[:3]], [v for _, v in rows[3:]], prefix=p)
     else:
         k, kc, w = _scales(cal, "mG")
         warn += w
@@ -269,12 +286,33 @@ def write_ardupilot(cal: Calibration, instance=None, **_):
             head.append(f"# compass instance {slot} (0-based, COMPASS_OFS{n}), firmware 3.6 and later: corrected = MAT * "
                         f"(COMPASS_SCALE{n} * (raw + COMPASS_OFS{n})) + COMPASS_MOT{n} * x, MAT from DIA{n} (diagonal) "
                         f"and ODI{n} (xy, xz, yz), milligauss")
+        # COMPASS_SCALE (firmware 4.0 and later): ArduPilot's calibrator keeps DIA/ODI as fitted to the cloud's
+        # own radius and puts the gain to the expected field in the scale (CompassCalibrator::fix_radius); spherecal
+        # does the same when the fit knew the local field, else the scale is 1 and the gain stays in DIA/ODI
+        has_scale = (f"COMPASS_SCALE{n}" in vparams) if vparams else not old_fw
+        scale = 1.0
+        if has_scale and field_known(cal):
+            g = float(np.cbrt(np.linalg.det(S)))
+            if autopilot_limits.AP_SCALE_RANGE[0] <= g <= autopilot_limits.AP_SCALE_RANGE[1]:
+                scale = g
+            else:
+                warn.append(f"the gain to the local field ({g:.4g}) is outside COMPASS_SCALE's {1 / 1.5:.3f}..1.5 "
+                            "(ArduPilot's calibrator would say 'bad radius'): it stays in DIA/ODI with COMPASS_SCALE 1")
+        MAT = S / scale
         rows = [(f"COMPASS_OFS{n}_{a}", -offset[i] * k) for i, a in enumerate("XYZ")]
-        rows += [(f"COMPASS_DIA{n}_{a}", S[i, i]) for i, a in enumerate("XYZ")]
-        rows += [(f"COMPASS_ODI{n}_X", S[0, 1]), (f"COMPASS_ODI{n}_Y", S[0, 2]), (f"COMPASS_ODI{n}_Z", S[1, 2])]
-        if after or (after is None and (not vparams or f"COMPASS_SCALE{n}" in vparams
-                                        or any(k_.startswith("COMPASS_PMOT") for k_ in vparams))):
-            rows.append((f"COMPASS_SCALE{n}", 1.0))
+        rows += [(f"COMPASS_DIA{n}_{a}", MAT[i, i]) for i, a in enumerate("XYZ")]
+        rows += [(f"COMPASS_ODI{n}_X", MAT[0, 1]), (f"COMPASS_ODI{n}_Y", MAT[0, 2]), (f"COMPASS_ODI{n}_Z", MAT[1, 2])]
+        if has_scale:
+            rows.append((f"COMPASS_SCALE{n}", scale))
+            head.append(f"# COMPASS_SCALE{n} = {num(scale)}: " + (
+                "the gain from the cloud's radius to the local field the fit was given, as ArduPilot's calibrator "
+                "sets it (CompassCalibrator::fix_radius)" if scale != 1.0 else
+                "the fit was not told the local field (--field, --location), so DIA/ODI carry the whole gain to the "
+                "fitted field, as ArduPilot's calibrator leaves it without a GPS fix"))
+        log = (cal.metadata or {}).get("log") or {}
+        first_external = None if not veh else bool(veh.get("external")) and log.get("instance", slot) == 0
+        findings += autopilot_limits.ardupilot_compass([v for _, v in rows[:3]], MAT, scale, cal.field * kc,
+                                                       _fitness(cal, kc), vparams, n, first_external)
         kept = [vparams.get(f"COMPASS_MOT{n}_{a}") for a in "XYZ"]
         if kind is not None:
             # the motor term in raw units per A (per full throttle): 3.5 and older add it before MAT, 3.6+ after
@@ -305,6 +343,7 @@ def write_ardupilot(cal: Calibration, instance=None, **_):
                 head.append(f"# COMPASS_MOT{n}_* and COMPASS_MOTCT are left as they are (the fit kept the vehicle's "
                             "motor compensation, which firmware 3.5 and older add before MAT)")
     _check_rows("ardupilot", rows)
+    warn += autopilot_limits.settle(findings, "ardupilot", limits, context=[x for x in warn if "physical unit" in x])
     head += verdict_lines(veh)
     head += _change_lines(rows, veh)
     head += [f"# {ln}" for ln in ((cal.metadata or {}).get("orientation") or {}).get("advice", [])]
@@ -359,9 +398,10 @@ def read_ardupilot(text: str, template=None):
     return build(off, MAT * (k / kc), template.field if template else 500.0, template)
 
 
-def write_px4(cal: Calibration, instance=None, **_):
+def write_px4(cal: Calibration, instance=None, limits: str = "refuse", **_):
     slot, veh, dev = resolve_slot(cal, "px4", instance)
     warn = []
+    findings = []
     head = ["# Onboard parameters (QGroundControl format: vehicle, component, name, value, type)"]
     head += [f"# {ln}" for ln in describe(cal)]
     rows = []
@@ -386,6 +426,7 @@ def write_px4(cal: Calibration, instance=None, **_):
         rows += [(f"{p}{a}OFF", offset[i] * k) for i, a in enumerate("XYZ")]
         rows += [(f"{p}{a}SCALE", S[i, i]) for i, a in enumerate("XYZ")]
         rows += [(f"{p}XODIAG", S[0, 1]), (f"{p}YODIAG", S[0, 2]), (f"{p}ZODIAG", S[1, 2])]
+        findings += autopilot_limits.px4_mag([v for _, v in rows[:3]], S, cal.field * kc, prefix=p)
         if kind is not None:
             comp = -per * k * (1000.0 if kind == "current" else 1.0)
             head.append(f"# power compensation: corrected = S * ((raw + COMP * power) - OFF), CAL_MAG_COMP_TYP "
@@ -397,6 +438,7 @@ def write_px4(cal: Calibration, instance=None, **_):
         elif any(k_.endswith("COMP") and v for k_, v in ((veh or {}).get("parameters") or {}).items()):
             head.append(f"# {p}XCOMP/YCOMP/ZCOMP are left as they are (the fit kept the vehicle's power compensation)")
     _check_rows("px4", rows)
+    warn += autopilot_limits.settle(findings, "px4", limits, context=[x for x in warn if "physical unit" in x])
     head += verdict_lines(veh)
     head += _change_lines(rows, veh)
     if dev is not None:

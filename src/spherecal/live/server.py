@@ -316,7 +316,10 @@ class LiveServer:
         d = self.session.sensors.get(sensor)
         if d is None or d.cal is None:
             return web.Response(status=404, text=f"no calibration of the {sensor} yet")
-        text, warns = export(d.cal, fmt)
+        try:
+            text, warns = export(d.cal, fmt)
+        except SpherecalError as exc:  # a number the target cannot hold, a calibration the autopilot refuses
+            return web.Response(status=422, text=str(exc))
         ext = {"json": "json", "c": "h", "arduino": "ino", "ardupilot": "param", "px4": "params", "matlab": "m",
                "magneto": "txt", "ros": "yaml", "csv": "csv"}[fmt]
         resp = web.Response(text=text, content_type="text/plain")
