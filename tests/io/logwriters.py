@@ -208,7 +208,7 @@ def compass_params(slot, ofs, dia=(1, 1, 1), odi=(0, 0, 0), mot=(0, 0, 0), scale
 
 def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed=0, compasses=None, params=None,
                   param_changes=(), current=None, motct=0, parm=True, noise_mG=0.7, write_imu=True, still=False,
-                  throttle=None):
+                  throttle=None, heater=False):
     """A synthetic ArduPilot DataFlash log and its truth.
 
     compasses: list of dicts with
@@ -260,6 +260,9 @@ def ardupilot_log(path, *, style="4", seconds=150.0, mag_hz=20, imu_hz=100, seed
         df.define("MSG", "QZ", "TimeUS,Message")
         df.define("CTUN", "Qfff", "TimeUS,ThI,ABst,ThO")
         df.write("MSG", 0, "ArduCopter V4.5.7 (2a3dc4b7)")
+        if heater:  # IMU_heater.cpp logs the board heater at 1 Hz
+            df.define("HEAT", "Qfffff", "TimeUS,Temp,Targ,P,I,Out")
+            df.write("HEAT", 1000, 45.0, 45.0, 1.0, 0.5, 35.0)
     else:
         df.define("PARM", "Nf", "Name,Value")
         for k in range(len(compasses)):

@@ -164,6 +164,18 @@ def test_throttle_motor_compensation_in_each_firmware_unit(tmp_path, style):
     assert ("0..1000" in src.logged) == (style == "3")
 
 
+def test_heater_offset_of_an_internal_compass_is_said_kept(tmp_path):
+    """HAL_HEATER_MAG_OFFSET (AP_Compass_Backend::rotate_field) is added to internal compasses before the
+    calibration, in proportion to HEAT.Out; its size is in the board's hwdef, not in the log: kept, and said."""
+    comp = [_one(params=compass_params(0, ofs=(-100, 70, -30), dia=(1.02, 0.98, 1.0), odi=(0.01, 0, -0.01),
+                                       external=0, dev_id=97539))]
+    path, _ = ardupilot_log(tmp_path / "heat.bin", compasses=comp, seconds=20, heater=True)
+    s = logs.load(path, "dataflash").select("magnetometer", 0)
+    assert any("HAL_HEATER_MAG_OFFSET" in n and "kept, not undone" in n for n in s.notes)
+    path, _ = ardupilot_log(tmp_path / "noheat.bin", compasses=comp, seconds=20)
+    assert not any("HEATER" in n for n in logs.load(path, "dataflash").select("magnetometer", 0).notes)
+
+
 def test_instance_matched_by_device_id(tmp_path, capsys):
     # firmware 4.x logs compasses in priority order: MAG I=0 is the compass whose COMPASS_DEV_ID2 equals
     # COMPASS_PRIO1_ID, so its parameters are COMPASS_OFS2
@@ -284,7 +296,7 @@ MAG_FIELDS = [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("uin
 
 
 def _ulog(path, *, swap_ids=True, change_at=None, comp=None, driver_calibrated=False, only_calibrated=False,
-          seconds=60):
+          seconds=60, thermal=None):
     t, w, R = vehicle(seconds, 20.0, seed=5)
     hb = body_field(R)  # gauss
     truth = {}
@@ -306,6 +318,17 @@ def _ulog(path, *, swap_ids=True, change_at=None, comp=None, driver_calibrated=F
             u.param(f"CAL_MAG{n}_{a}ODIAG", 0.0)
             u.param(f"CAL_MAG{n}_{a}COMP", float(comp[mid][("XYZ").index(a)]) if comp is not None else 0.0)
     u.param("CAL_MAG_COMP_TYP", 2 if comp is not None else 0)
+    temperature = np.full(len(t), 30.0)
+    if thermal is not None:  # TC_M0 for sensor_mag 0: X1 (gauss per K) and X2 per axis, TREF 25, TMIN 0, TMAX 50
+        u.param("TC_M_ENABLE", 1)
+        u.param("TC_M0_ID", ids[0])
+        for order, coef in ((1, thermal[0]), (2, thermal[1])):
+            for i in range(3):
+                u.param(f"TC_M0_X{order}_{i}", float(coef[i]))
+        u.param("TC_M0_TREF", 25.0)
+        u.param("TC_M0_TMIN", 0.0)
+        u.param("TC_M0_TMAX", 50.0)
+        temperature = 20.0 + 40.0 * t / t[-1]  # the board warms from 20 to 60 C (clipped at TMAX 50)
     u.param("SENS_BOARD_ROT", 0)
     fields = list(MAG_FIELDS)
     if driver_calibrated:
@@ -327,6 +350,11 @@ def _ulog(path, *, swap_ids=True, change_at=None, comp=None, driver_calibrated=F
             # reading with power = battery_status.current_a * 0.001 (kA) for CAL_MAG_COMP_TYP 2
             # (src/modules/sensors/vehicle_magnetometer/VehicleMagnetometer.cpp, Run)
             raw = raw - np.outer(current * 0.001, comp[mid])
+        if thermal is not None and mid == 0:
+            # the sensor drifts by what the vehicle's thermal compensation takes off again (Magnetometer::Correct
+            # subtracts TemperatureCompensation::calc_thermal_offsets_3D's offset with CAL_MAGn_xOFF)
+            dT = np.clip(temperature, 0.0, 50.0) - 25.0
+            raw = raw + np.outer(dT, thermal[0]) + np.outer(dT ** 2, thermal[1])
         raws.append(raw)
     truth["raw"] = raws
     for i, tt in enumerate(t):
@@ -338,7 +366,7 @@ def _ulog(path, *, swap_ids=True, change_at=None, comp=None, driver_calibrated=F
             if only_calibrated:
                 continue
             r = raws[mid][i]
-            vals = {"timestamp": us, "timestamp_sample": us, "device_id": ids[mid], "temperature": 30.0,
+            vals = {"timestamp": us, "timestamp_sample": us, "device_id": ids[mid], "temperature": float(temperature[i]),
                     "error_count": 0, "is_external": mid == 0}
             if driver_calibrated:
                 x = r - vehicle_ofs[mid]  # the driver applied OFF (scale 1)
@@ -349,6 +377,28 @@ def _ulog(path, *, swap_ids=True, change_at=None, comp=None, driver_calibrated=F
         u.write("vehicle_magnetometer", 0, {"timestamp": us, "magnetometer_ga": list(hb[i])})
     truth["hard"] = hard
     return u.save(path), truth
+
+
+def test_ulog_thermal_offset_undone_and_kept(tmp_path):
+    """PX4 1.14+: ``calibration::Magnetometer::Correct`` is ``R S ((raw + power COMP) - thermal - OFF)``
+    with the thermal offset of ``TemperatureCompensation::calc_thermal_offsets_3D``
+    (src/modules/temperature_compensation/TemperatureCompensation.cpp): ``X0 + X1 dT + X2 dT^2 + X3 dT^3``,
+    ``dT = clip(T, TMIN, TMAX) - TREF`` with TC_M0_* of the sensor's device id (TC_M0_ID)."""
+    X1, X2 = np.array([0.002, -0.0015, 0.001]), np.array([2e-5, 0.0, -3e-5])
+    path, truth = _ulog(tmp_path / "tc.ulg", thermal=(X1, X2), swap_ids=False)
+    s = logs.load(path, "ulog").select("magnetometer", 0)
+    assert np.allclose(s.xyz, truth["raw"][0], atol=1e-6)  # sensor_mag as logged: it drifts with temperature
+    assert any("thermal offset" in n and "kept" in n for n in s.notes)
+    clean = truth["raw"][0] - (np.outer(np.clip(20.0 + 40.0 * (s.time - 2.0) / (s.time[-1] - 2.0), 0, 50) - 25, X1)
+                               + np.outer((np.clip(20.0 + 40.0 * (s.time - 2.0) / (s.time[-1] - 2.0), 0, 50) - 25) ** 2,
+                                          X2))
+    assert np.abs(s.for_fit() - clean).max() < 1e-5  # what the vehicle's correction starts from
+    import spherecal
+
+    cal = spherecal.fit(s.for_fit(), sensor="magnetometer", units="gauss")
+    naive = spherecal.fit(s.xyz, sensor="magnetometer", units="gauss", checks=False)
+    assert np.abs(cal.offset - truth["hard"][0]).max() < 2e-3
+    assert np.abs(naive.offset - truth["hard"][0]).max() > 5 * np.abs(cal.offset - truth["hard"][0]).max()
 
 
 def test_ulog_instance_matching_by_device_id_and_changed_parameters(tmp_path, capsys):

@@ -46,6 +46,7 @@ from __future__ import annotations
 import contextlib
 import math
 import re
+from dataclasses import replace
 
 import numpy as np
 
@@ -289,7 +290,11 @@ def undo(vc: VehicleCorrection, logged) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- DataFlash
-_TYPES = ["MAG", "MAG2", "MAG3", "IMU", "IMU2", "IMU3", "PARM", "CURR", "BAT", "CTUN", "ATT", "MSG", "VER"]
+_TYPES = ["MAG", "MAG2", "MAG3", "IMU", "IMU2", "IMU3", "PARM", "CURR", "BAT", "CTUN", "ATT", "MSG", "VER", "HEAT"]
+HEATER_NOTE = ("the board's heater offset for internal compasses (HAL_HEATER_MAG_OFFSET of the board's hwdef, added in "
+               "AP_Compass_Backend::rotate_field in proportion to the heater duty cycle logged as HEAT.Out) is part of "
+               "these readings as it is of ArduPilot's own calibration samples: it is kept, not undone, and the vehicle "
+               "goes on adding it (its size is a board constant the log does not hold)")
 
 
 class PrintCounter:
@@ -427,6 +432,8 @@ def load_dataflash(path, params_file: ParamTimeline | None = None) -> LogContent
         try:
             s = _compass_series(a, inst, name, params, have_parm or params_file is not None, current, throttle, after,
                                 why_order, path)
+            if counts.get("HEAT") and s.vehicle is not None and s.vehicle.external is False:
+                s = replace(s, notes=tuple(s.notes) + (f"{name}: {HEATER_NOTE}",))
             series[key] = s
             status = s.how
         except CorrectionUnknown as exc:

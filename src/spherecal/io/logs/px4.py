@@ -107,6 +107,46 @@ class _Refused(Exception):
     pass
 
 
+THERMAL_SOURCE = ("PX4 src/modules/temperature_compensation/TemperatureCompensation.cpp (calc_thermal_offsets_3D), "
+                  "applied in calibration::Magnetometer::Correct")
+
+
+def thermal_offsets(params: ParamTimeline, device_id, temperature, times) -> tuple[np.ndarray | None, str | None]:
+    r"""PX4's magnetometer thermal offset at each reading, or (None, why not) - or (None, None) when the
+    vehicle applies none.
+
+    With TC_M_ENABLE = 1 and a block k whose TC_Mk_ID is the sensor's device id (PX4 1.14 and later),
+    ``TemperatureCompensation::calc_thermal_offsets_3D`` gives, per axis i,
+
+    .. math:: \tau_i = X0_i + X1_i\,\Delta T + X2_i\,\Delta T^2 + X3_i\,\Delta T^3, \quad
+              \Delta T = \mathrm{clip}(T, \mathrm{TMIN}, \mathrm{TMAX}) - \mathrm{TREF}
+
+    (TC_Mk_X{p}_{i}, TC_Mk_TREF/TMIN/TMAX, T = ``sensor_mag.temperature``), and
+    ``Magnetometer::Correct`` subtracts it with the offset: ``R S ((raw + power COMP) - tau - OFF)``."""
+    if int(params.get("TC_M_ENABLE", 0) or 0) != 1 or device_id is None:
+        return None, None
+    block = next((k for k in range(4) if params.get(f"TC_M{k}_ID") is not None
+                  and int(params.get(f"TC_M{k}_ID")) == int(device_id)), None)
+    if block is None:
+        return None, None
+    p = f"TC_M{block}_"
+    X = np.array([[params.get(f"{p}X{order}_{i}", 0.0) or 0.0 for i in range(3)] for order in range(4)], float)
+    if not np.any(X):
+        return None, None
+    if temperature is None:
+        return None, (f"TC_M_ENABLE = 1 with {p}* for device {device_id}, but the log holds no sensor_mag temperature: "
+                      "the vehicle's thermal offset is not undone (the fitted offset holds it at the log's "
+                      "temperatures, and the vehicle will subtract it again)")
+    T = np.asarray(temperature, float)
+    tref = float(params.get(f"{p}TREF", 25.0))
+    dT = np.clip(T, float(params.get(f"{p}TMIN", 0.0)), float(params.get(f"{p}TMAX", 100.0))) - tref
+    if not np.all(np.isfinite(dT)):
+        return None, (f"{p}*: the sensor_mag temperature is not finite at some readings: the vehicle's thermal offset "
+                      "is not undone")
+    tau = X[0] + np.outer(dT, X[1]) + np.outer(dT ** 2, X[2]) + np.outer(dT ** 3, X[3])
+    return tau, None
+
+
 def _series_of(kind, topic, mid, d, params, power, raw_topics, label_units):
     t = np.asarray(d.data["timestamp"], dtype=float) * 1e-6
     xyz = np.column_stack([np.asarray(d.data[a], dtype=float) for a in ("x", "y", "z")])
@@ -145,7 +185,7 @@ def _series_of(kind, topic, mid, d, params, power, raw_topics, label_units):
         else:
             ext, rot = False, None
             R = board_rotation(params) if board_rotation(params) is not None else np.eye(3)
-        comp = None
+        comp, power_comp = None, False
         if kind == "magnetometer" and not driver_cal:
             c = np.column_stack([params.at(N[f"{a}COMP"], t, 0.0) for a in "XYZ"])
             typ = params.get("CAL_MAG_COMP_TYP", 0) or 0
@@ -155,6 +195,15 @@ def _series_of(kind, topic, mid, d, params, power, raw_topics, label_units):
                                    "throttle or battery current to undo the power compensation with")
                 pt, pv = power[typ]
                 comp = c * interp(pt, pv, t)[:, None]
+            power_comp = comp is not None
+            tau, why = thermal_offsets(params, dev, d.data.get("temperature"), t)
+            if why:
+                notes.append(f"{topic} {mid}: {why}")
+            if tau is not None:  # kept like the power compensation: the vehicle goes on subtracting it
+                comp = (comp if comp is not None else 0.0) - tau
+                notes.append(f"{topic} {mid}: the vehicle's thermal offset (TC_M_ENABLE, {THERMAL_SOURCE}; "
+                             f"{float(np.abs(tau).max()):.4g} gauss at most over the log) is kept: taken off the raw "
+                             "readings before the fit, as the vehicle does")
         offset = o - (comp if comp is not None else 0.0)
         if driver_cal:
             # x = (r k - o) .* s  ->  r k = x ./ s + o (the matrix is diagonal then)
@@ -184,6 +233,7 @@ def _series_of(kind, topic, mid, d, params, power, raw_topics, label_units):
         series_comp = None
         if comp is not None:
             series_comp = comp
+        if power_comp:
             notes.append(f"{topic} {mid}: the vehicle's power compensation (CAL_MAG_COMP_TYP, {N['XCOMP']}..) is kept: "
                          "it is applied to the raw readings before the fit")
         return LogSeries(kind, mid, topic, label_units, xyz_raw, t, logged, how, vehicle=vc, compensation=series_comp,
