@@ -94,6 +94,10 @@ def test_offsets_learnt_in_flight_follow_the_logged_ofs(tmp_path):
 
 @pytest.mark.parametrize("style", ["4", "3"])
 def test_motor_compensation_undone_and_kept(tmp_path, style):
+    """ArduPilot ``AP_Compass_Backend::correct_field`` (libraries/AP_Compass/AP_Compass_Backend.cpp):
+    ``mag += offsets; mag *= scale; mag = MAT * mag; mag += COMPASS_MOT * current`` from 3.6 on; 3.5 and
+    older add the motor offset with the offsets, before ``MAT``. Logs of both generations (the writer's
+    style 4 and 3), the raw readings recovered, and the exported parameters applied with that same formula."""
     k = np.array([2.0, -1.5, 3.0])  # the compass really sees k mG per A
     D = ap_matrix((1.02, 0.98, 1.0), (0.01, 0, -0.01))
     mot = -D @ k if style == "4" else -k  # the vehicle's COMPASS_MOT cancels it (after or before the matrix)
