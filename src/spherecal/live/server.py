@@ -316,8 +316,9 @@ class LiveServer:
         d = self.session.sensors.get(sensor)
         if d is None or d.cal is None:
             return web.Response(status=404, text=f"no calibration of the {sensor} yet")
+        limits = "warn" if request.query.get("force") == "1" else "refuse"
         try:
-            text, warns = export(d.cal, fmt)
+            text, warns = export(d.cal, fmt, limits=limits)
         except SpherecalError as exc:  # a number the target cannot hold, a calibration the autopilot refuses
             return web.Response(status=422, text=str(exc))
         ext = {"json": "json", "c": "h", "arduino": "ino", "ardupilot": "param", "px4": "params", "matlab": "m",
