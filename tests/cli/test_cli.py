@@ -104,17 +104,11 @@ def test_full_sphere_recording_quality():
 
 def test_fit_outputs_by_extension_export_and_convert(tmp_path, capsys):
     j, prm, h = tmp_path / "cal.json", tmp_path / "cal.param", tmp_path / "cal.h"
-    # counts read as milligauss: ArduPilot's pre-arm checks would refuse the offsets and the field (exit 3, nothing
-    # written, the unit named); --force writes it and says so
-    assert main(["fit", str(BUNDLED / "qmc5883l_noisy.csv"), "--sensor", "magnetometer", "-o", str(j), "-o", str(prm)]) == 3
-    err = capsys.readouterr().err
-    assert not j.exists() and not prm.exists()
-    assert "Compass offsets too high" in err and "not a physical unit" in err and "--force" in err
-    assert main(["fit", str(BUNDLED / "qmc5883l_noisy.csv"), "--sensor", "magnetometer", "-o", str(j), "-o", str(prm),
-                 "--force"]) == 0
+    assert main(["fit", str(BUNDLED / "qmc5883l_noisy.csv"), "--sensor", "magnetometer", "-o", str(j), "-o", str(prm)]) == 0
     out = capsys.readouterr().out
     assert "(ardupilot)" in out and "not a physical unit" in out  # counts: ArduPilot wants mGauss, and says so
-    assert "COMPASS_OFS_X" in prm.read_text() and "ArduPilot would refuse this (written with --force)" in prm.read_text()
+    text = prm.read_text()  # in counts ArduPilot's limits (in mG) cannot be judged: the file says they were not checked
+    assert "COMPASS_OFS_X" in text and "acceptance limits (spherecal.export.limits) were not checked" in text
     assert main(["export", str(j), "--to", "c", "--name", "qmc", "-o", str(h)]) == 0
     assert "qmc_matrix[3][3]" in h.read_text()
     back = tmp_path / "back.json"

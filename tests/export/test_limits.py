@@ -9,6 +9,7 @@ PX4 ``check_calibration_result`` in mag_calibration.cpp (0.2 <= radius < 0.7 G; 
 1.3 G only warned about).
 """
 
+import copy
 import json
 
 import numpy as np
@@ -40,16 +41,20 @@ def test_offset_beyond_compass_offs_max_is_refused_naming_it():
     assert e.value.reasons == ("autopilot",)
     text, warns = export(cal, "ardupilot", limits="warn")
     assert "COMPASS_OFS_X,2150" in text and any("would refuse" in w for w in warns)
-    assert "# warning: ArduPilot would refuse this (written with --force)" in text
+    assert "# warning: ArduPilot would refuse this (written with --force or --no-checks)" in text
 
 
 def test_the_vehicles_own_compass_offs_max_decides():
-    veh = {**VEHICLE, "parameters": {**VEHICLE["parameters"], "COMPASS_OFFS_MAX": 2500.0}}
+    veh = {**VEHICLE, "limits": {"COMPASS_OFFS_MAX": 2500.0, "COMPASS_CAL_FIT": None}}
     text, _ = export(_mag((-2150.0, 0.0, 0.0), vehicle=veh), "ardupilot")  # the vehicle allows it
     assert "COMPASS_OFS_X,2150" in text
-    old = {**VEHICLE, "parameters": {k: v for k, v in VEHICLE["parameters"].items() if k != "COMPASS_SCALE"}}
-    with pytest.raises(InsufficientDataError, match="without COMPASS_OFFS_MAX"):  # a firmware before it: 600
-        export(_mag((-700.0, 0.0, 0.0), vehicle=old), "ardupilot")
+    tight = {**VEHICLE, "limits": {"COMPASS_OFFS_MAX": 800.0}}
+    with pytest.raises(InsufficientDataError, match="above 800 .the vehicle's COMPASS_OFFS_MAX"):
+        export(_mag((-700.0, 500.0, 0.0), vehicle=tight), "ardupilot")
+    old = {**VEHICLE, "motor_after_matrix": False, "firmware_version": [3, 3], "limits": {"COMPASS_OFFS_MAX": None},
+           "parameters": {k: v for k, v in VEHICLE["parameters"].items() if k != "COMPASS_SCALE"}}
+    with pytest.raises(InsufficientDataError, match="fixed limit of firmware 3.3, before COMPASS_OFFS_MAX"):
+        export(_mag((-700.0, 0.0, 0.0), vehicle=old), "ardupilot")  # the pre-arm check of 3.4 and older: 600
 
 
 @pytest.mark.parametrize("kw, words", [
@@ -67,7 +72,7 @@ def test_ardupilot_calibrator_and_prearm_limits(kw, words):
 def test_fitness_above_compass_cal_fit_is_refused():
     sim = simulate(600, field=500.0, noise=0.06, seed=5)  # 6 % noise: an RMS residual of about 30 mG
     cal = spherecal.fit(sim.raw, sensor="magnetometer", units="mG", field=500.0, checks=False)
-    first = {**VEHICLE, "parameters": {**VEHICLE["parameters"], "COMPASS_CAL_FIT": 16.0}}
+    first = {**VEHICLE, "limits": {"COMPASS_CAL_FIT": 16.0}}
     with pytest.raises(InsufficientDataError, match="RMS residual is .* above 16 mG"):
         export(cal.replace(metadata={**cal.metadata, "vehicle": first, "log": {"instance": 0}}), "ardupilot")
     # an internal compass gets twice the tolerance (AP_Compass_Calibration.cpp, _start_calibration)
@@ -137,3 +142,45 @@ def test_export_without_a_log_states_the_old_firmware_motor_term():
     P = params(text)
     assert np.allclose([P[f"COMPASS_MOT_{a}"] for a in "XYZ"], [-0.5, 0.2, -0.1])
     assert "firmware 3.5 and older add the motor term before MAT" in text
+
+
+def test_field_strength_is_the_corrected_field_whatever_the_scale_split():
+    """'Check mag field' judges |MAT SCALE (raw + OFS)|, the calibration's field; the calibrator's radius is
+    that over COMPASS_SCALE. A 700 mG field with the gain in COMPASS_SCALE is accepted; 900 mG is not."""
+    sim = simulate(1500, field=1.0, noise=0.003, seed=9, offset=(0.1, -0.05, 0.08))
+    raw = sim.raw * 650.0
+    ok = spherecal.fit(raw, sensor="magnetometer", units="mG", field=700.0)
+    P = params(export(ok, "ardupilot")[0])
+    assert abs(P["COMPASS_SCALE"] - 700 / 650) < 0.01
+    high = spherecal.fit(raw, sensor="magnetometer", units="mG", field=900.0)
+    with pytest.raises(InsufficientDataError, match="corrected field would be 900 mG"):
+        export(high, "ardupilot")
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda m: m.update(vehicle=["ardupilot"]), "metadata.vehicle"),
+    (lambda m: m.update(log="MAG"), "metadata.log"),
+    (lambda m: m["vehicle"].update(parameters=[1, 2]), "metadata.vehicle.parameters"),
+    (lambda m: m["vehicle"]["parameters"].update(COMPASS_MOT_X="big"), "metadata.vehicle.parameters.COMPASS_MOT_X"),
+    (lambda m: m["vehicle"].update(limits={"COMPASS_OFFS_MAX": "abc"}), "metadata.vehicle.limits.COMPASS_OFFS_MAX"),
+    (lambda m: m["vehicle"].update(limits={"COMPASS_OFFS_MAX": float("nan")}), "metadata.vehicle.limits"),
+    (lambda m: m["vehicle"].update(slot=True), "metadata.vehicle.slot"),
+    (lambda m: m["vehicle"].update(motor_after_matrix="false"), "metadata.vehicle.motor_after_matrix"),
+    (lambda m: m["vehicle"].update(current_calibration={"matrix": [[1, 0], [0, 1]]}),
+     "metadata.vehicle.current_calibration.matrix"),
+    (lambda m: m["vehicle"].update(comparison="fine"), "metadata.vehicle.comparison"),
+    (lambda m: m.update(orientation="38"), "metadata.orientation"),
+    (lambda m: m.update(covariates="current"), "metadata.covariates"),
+])
+@pytest.mark.parametrize("fmt", ["ardupilot", "px4"])
+def test_edited_metadata_is_exit_2_naming_the_entry_and_nothing_written(tmp_path, capsys, edit, key, fmt):
+    d = _mag().to_dict()
+    d["metadata"] = {"vehicle": {**copy.deepcopy(VEHICLE), "autopilot": fmt,
+                                 "current_calibration": {"matrix": np.eye(3).tolist()}}, "log": {"instance": 0}}
+    edit(d["metadata"])
+    js = tmp_path / "edited.json"
+    js.write_text(json.dumps(d))  # (a NaN is written as NaN, which Python's JSON reader takes back)
+    out = tmp_path / "out.param"
+    assert main(["export", str(js), "--to", fmt, "-o", str(out), "--force"]) == 2
+    err = capsys.readouterr().err
+    assert not out.exists() and key in err and "Traceback" not in err

@@ -154,11 +154,14 @@ def test_compass_2_exports_compass_ofs2(log171, tmp_path, logged, capsys):
     assert all(abs(new[f"COMPASS_OFS2_{a}"] - P[f"COMPASS_OFS2_{a}"]) < 60 for a in "XYZ")
     capsys.readouterr()
     # export agrees with fit: instance 1 again (or none) writes OFS2, instance 0 is refused
-    # its residual (33 mG) is above what ArduPilot's calibrator accepts for an internal compass (2 x COMPASS_CAL_FIT):
-    # --no-checks wrote it with the finding in the file; export refuses it without --force
-    assert "would refuse this (written with --force): its calibrator fails the fit" in out.read_text()
+    # its residual (33 mG) is above what ArduPilot's calibrator accepts for an internal compass (2 x COMPASS_CAL_FIT),
+    # and neither calibration holds |field| on this flight: --no-checks wrote it with both in the file; export
+    # refuses it without --force
+    text = out.read_text()
+    assert "would refuse this (written with --force or --no-checks): its calibrator fails the fit" in text
+    assert "COMPASS_CAL_FIT" in text and "# verdict of the comparison with the vehicle's current calibration: neither" in text
     assert main(["export", str(js), "--to", "ardupilot"]) == 3
-    assert "COMPASS_CAL_FIT" in capsys.readouterr().err
+    assert "says to keep that (neither calibration holds" in capsys.readouterr().err
     assert main(["export", str(js), "--to", "ardupilot", "--force"]) == 0
     assert "COMPASS_OFS2_X," in capsys.readouterr().out
     assert main(["export", str(js), "--to", "ardupilot", "--instance", "1", "--force"]) == 0

@@ -457,3 +457,95 @@ def test_ulog_with_only_calibrated_topics_is_refused(tmp_path, capsys):
     assert main(["fit", str(path), "--sensor", "magnetometer"]) == 2
     assert main(["inspect", str(path)]) == 0
     assert "NOT USABLE" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- exports as the autopilot takes them
+def _ap_apply(P, raw, n="", x=None, after=True):
+    """ArduPilot AP_Compass_Backend::correct_field on raw readings with the parameters P of a .param file:
+    3.6+: mag += OFS; mag *= SCALE; mag = MAT mag; mag += MOT x. 3.5 and older: MAT (raw + OFS + MOT x)."""
+    MAT = ap_matrix([P[f"COMPASS_DIA{n}_{a}"] for a in "XYZ"], [P[f"COMPASS_ODI{n}_{a}"] for a in "XYZ"])
+    ofs = np.array([P[f"COMPASS_OFS{n}_{a}"] for a in "XYZ"])
+    mot = np.array([P.get(f"COMPASS_MOT{n}_{a}", 0.0) for a in "XYZ"])
+    xm = np.zeros((len(raw), 3)) if x is None else np.outer(x, mot)
+    if after:
+        return (raw + ofs) * P.get(f"COMPASS_SCALE{n}", 1.0) @ MAT.T + xm
+    return (raw + ofs + xm) @ MAT.T
+
+
+def test_the_vehicles_compass_offs_max_from_the_log(tmp_path, capsys):
+    """AP_Arming::compass_checks refuses offsets longer than COMPASS_OFFS_MAX: the log's own value decides."""
+    hard = np.array([700.0, 500.0, 300.0])  # 911 mG: above 600, below the 4.x default 1800
+    for offs_max, code in ((1800.0, 0), (800.0, 3)):
+        comp = [_one(hard=hard, params=compass_params(0, ofs=(0, 0, 0), dev_id=97539))]
+        path, _ = ardupilot_log(tmp_path / f"o{int(offs_max)}.bin", compasses=comp, seconds=60,
+                                params={"COMPASS_OFFS_MAX": offs_max})
+        out = tmp_path / f"o{int(offs_max)}.param"
+        assert main(["fit", str(path), "--sensor", "magnetometer", "--no-orientation", "-o", str(out), "--quiet"]) == code
+        err = capsys.readouterr().err
+        assert out.exists() == (code == 0)
+        if code:
+            assert "above 800 (the vehicle's COMPASS_OFFS_MAX)" in err and "Compass offsets too high" in err
+
+
+@pytest.mark.parametrize("style", ["4", "3"])
+def test_covariate_term_on_top_of_the_vehicles_motor_compensation(tmp_path, style):
+    """The vehicle cancels half of the interference (COMPASS_MOT); the fit with --covariates current sees the
+    readings with that half applied and finds the other half: the export writes both, in the firmware's form."""
+    k = np.array([2.0, -1.5, 3.0])  # mG per A the compass sees
+    D = ap_matrix((1.02, 0.98, 1.0), (0.01, 0, -0.01))
+    half = (-D @ k if style == "4" else -k) / 2
+    comp = [_one(mot_true=k, params=compass_params(0, ofs=(-100, 70, -30), dia=(1.02, 0.98, 1.0), odi=(0.01, 0, -0.01),
+                                                   mot=half, dev_id=97539))]
+
+    def current(t):
+        return 15 + 12 * np.sin(2 * np.pi * t / 17.0)
+
+    path, truth = ardupilot_log(tmp_path / "half.bin", style=style, compasses=comp, seconds=90, current=current, motct=2)
+    out = tmp_path / "half.param"
+    assert main(["fit", str(path), "--sensor", "magnetometer", "--no-orientation", "--covariates", "current", "--force",
+                 "-o", str(out), "--quiet"]) == 0
+    P = _param_file(out.read_text())
+    s = logs.load(path, "dataflash").select("magnetometer", 0)
+    f = _ap_apply(P, s.xyz, x=current(s.time), after=style == "4")
+    r = np.linalg.norm(f, axis=1)
+    assert np.std(r) / np.mean(r) < 0.004  # the whole interference cancelled (half of it alone leaves ~3 %)
+    MAT = ap_matrix([P[f"COMPASS_DIA_{a}"] for a in "XYZ"], [P[f"COMPASS_ODI_{a}"] for a in "XYZ"])
+    full = -MAT * P.get("COMPASS_SCALE", 1.0) @ k if style == "4" else -k
+    assert np.allclose([P[f"COMPASS_MOT_{a}"] for a in "XYZ"], full, atol=0.15)
+
+
+def test_a_covariate_fit_is_compared_with_its_covariate(tmp_path, capsys):
+    """The vehicle comparison applies the new calibration with its current term: a log whose interference
+    follows the current (uncompensated) is an improvement with --covariates current, not 'neither'."""
+    k = np.array([4.0, -3.0, 5.0])
+    comp = [_one(mot_true=k, params=compass_params(0, ofs=(-100, 70, -30), dia=(1.02, 0.98, 1.0), odi=(0.01, 0, -0.01),
+                                                   dev_id=97539))]
+    path, _ = ardupilot_log(tmp_path / "cur.bin", compasses=comp, seconds=90,
+                            current=lambda t: 15 + 12 * np.sin(2 * np.pi * t / 17.0), motct=0)
+    js = tmp_path / "cur.json"
+    assert main(["fit", str(path), "--sensor", "magnetometer", "--no-orientation", "--covariates", "current",
+                 "-o", str(js), "--quiet"]) == 0
+    c = json.loads(js.read_text())["metadata"]["vehicle"]["comparison"]
+    assert c["new_variation_percent"] < 0.3 and c["verdict"] in ("improvement", "this-flight-only")
+
+
+def test_ulog_covariate_on_top_of_the_vehicles_power_compensation(tmp_path):
+    """PX4 Magnetometer::Correct: S ((raw + power COMP) - OFF), power in kA: the exported xCOMP is the
+    vehicle's plus the fitted term (x 1000 per kA)."""
+    full = np.array([2.4, -1.2, 1.8])  # G/kA the vehicle should compensate
+    path, truth = _ulog(tmp_path / "half.ulg", comp=[full, np.zeros(3)], swap_ids=False, seconds=90)
+    # the log's vehicle compensates only half: rewrite its parameters to half (the readings keep the full interference)
+    data = bytearray(path.read_bytes())
+    import struct
+    for i, a in enumerate("XYZ"):
+        name = f"CAL_MAG0_{a}COMP".encode()
+        at = data.find(name)
+        j = at + len(name)
+        data[j:j + 4] = struct.pack("<f", float(full[i] / 2))
+    path.write_bytes(bytes(data))
+    out = tmp_path / "half.params"
+    assert main(["fit", str(path), "--sensor", "magnetometer", "--instance", "0", "--no-orientation", "--covariates",
+                 "current", "--force", "-o", str(out), "--quiet"]) == 0
+    rows = {ln.split("\t")[2]: float(ln.split("\t")[3]) for ln in out.read_text().splitlines()
+            if ln and not ln.startswith("#")}
+    assert np.allclose([rows[f"CAL_MAG0_{a}COMP"] for a in "XYZ"], full, atol=0.15)

@@ -105,6 +105,35 @@ def write_output(path: str | Path | None, data: str | bytes, what: str = "-o") -
     out_files.atomic_write(path, data, what=what)
 
 
+def write_outputs(items, what: str = "-o") -> None:
+    """Write several files all or none: each goes to a temporary file beside its target, and the
+    targets are replaced only when every one was written (a full disk or an unwritable folder for
+    the last leaves none of them).
+
+    Parameters
+    ----------
+    items : iterable of (path or None, str or bytes)
+        None: standard output, written after the files.
+    what : str
+        The option named in error messages.
+    """
+    import contextlib
+
+    later = []
+    with contextlib.ExitStack() as stack:
+        opened = []
+        for path, data in items:
+            if path is None:
+                later.append(data)
+                continue
+            mode = "wb" if isinstance(data, (bytes, bytearray)) else "w"
+            opened.append((stack.enter_context(out_files.atomic_open(path, mode, what=what)), data))
+        for fh, data in opened:
+            fh.write(data)
+    for data in later:
+        write_output(None, data)
+
+
 def extension_check(allowed: dict, what: str) -> Callable[[Path], None]:
     """A format check for :func:`check_outputs`: the target's extension must be one of ``allowed``.
 

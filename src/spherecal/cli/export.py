@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     check_instance(args.to, args.instance)
     common.check_outputs((args.output, "-o"), inputs=[args.calibration])
     cal = Calibration.load(args.calibration)
-    keep = logs.keep_current(cal.metadata.get("vehicle"), args.to)
+    keep = logs.keep_current(cal.metadata.get("vehicle"), args.to, neither=True)
     if keep and not args.force:
         from ..errors import InsufficientDataError
 
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if args.to in ("ardupilot", "px4"):  # what the file changes on the vehicle, parameter by parameter
         from ..export.autopilot import parameter_changes
 
-        for name, old, new in parameter_changes(cal, text):
+        for name, old, new in parameter_changes(cal, text, args.to):
             print(f"change: {logs.change_text(name, old, new)}", file=sys.stderr)
     if args.output:
         implied = EXTENSIONS.get(Path(args.output).suffix.lower())

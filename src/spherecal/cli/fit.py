@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     lim = common.export_limits(args)
     texts = [(out, format_for(out), *export(cal, format_for(out), limits=lim)) for out in args.output or []]
     notes = []
-    for out, fmt, text, warns in texts:  # every export is made before the first file is written
-        common.write_output(out, text)
+    common.write_outputs([(out, text) for out, _fmt, text, _w in texts])  # every export made first, then all or none
+    for out, fmt, _text, warns in texts:
         notes.append(f"wrote {out} ({fmt})" + "".join(f"\n  warning: {w}" for w in warns))
     if args.json:
         print(json.dumps(cal.to_dict(), allow_nan=False))
@@ -175,8 +175,8 @@ def run_segments(args: argparse.Namespace) -> int:
         for out in args.output or []:
             texts.append((part_path(out, p.part), format_for(out),
                           *export(p.calibration, format_for(out), limits=common.export_limits(args))))
-    for out, fmt_, text, warns in texts:
-        common.write_output(out, text)
+    common.write_outputs([(out, text) for out, _fmt, text, _w in texts])  # all or none
+    for out, fmt_, _text, warns in texts:
         notes.append(f"wrote {out} ({fmt_})" + "".join(f"\n  warning: {w}" for w in warns))
     if args.json:
         print(json.dumps(result.to_dict(), allow_nan=False))

@@ -104,21 +104,35 @@ def fit_series(args, series, contents):
 LOG_COVARIATES = ("current", "throttle")
 
 
+def calibrated(cal, series, contents) -> np.ndarray:
+    """The series calibrated by ``cal``, with the offset that moves with the log's current / throttle
+    when the calibration has one."""
+    cov = log_covariates(contents, list(cal.offset_terms), series.time, contents.path) if cal.offset_terms else None
+    return cal.apply(series.for_fit(), covariates=cov)
+
+
+def log_covariates(contents, names, times, path) -> dict:
+    """The log's current and / or throttle at ``times`` (``--covariates current,throttle``)."""
+    cov = {}
+    for name in names:
+        if name not in LOG_COVARIATES:
+            raise InputError(f"--covariates: a log offers {' and '.join(LOG_COVARIATES)}, found {name!r}")
+        series_c = getattr(contents, name)
+        if series_c is None:
+            raise InputError(f"--covariates: {path} holds no {name} (ArduPilot CURR/BAT for current, CTUN/RCOU for "
+                             "throttle; PX4 battery_status)")
+        cov[name] = interp(series_c[0], series_c[1], times)
+    return cov
+
+
 def _fit_log_extended(args, series, contents, xyz, units, kw):
     """``--gyro-aided`` and / or ``--covariates current,throttle`` on a log's magnetometer."""
     from ..fit.covariates import fit_covariates
     from ..fit.gyro import fit_gyro
     from ..fit.options import FitOptions
 
-    cov = {}
-    for name in [n.strip() for n in (getattr(args, "covariates", None) or "").split(",") if n.strip()]:
-        if name not in LOG_COVARIATES:
-            raise InputError(f"--covariates: a log offers {' and '.join(LOG_COVARIATES)}, found {name!r}")
-        series_c = getattr(contents, name)
-        if series_c is None:
-            raise InputError(f"--covariates: {args.file} holds no {name} (ArduPilot CURR/BAT for current, CTUN/RCOU for "
-                             "throttle; PX4 battery_status)")
-        cov[name] = interp(series_c[0], series_c[1], series.time)
+    names = [n.strip() for n in (getattr(args, "covariates", None) or "").split(",") if n.strip()]
+    cov = log_covariates(contents, names, series.time, args.file)
     opts = FitOptions(model=kw["model"], method=kw["method"], prior=kw["prior"], checks=kw["checks"],
                       sensor="magnetometer", units=units, field=args.field)
     if getattr(args, "gyro_aided", False):
@@ -182,7 +196,7 @@ def vehicle_comparison(series, cal, contents):
     ofs, mat = vc.current()
     # the vehicle's current calibration on every reading (the values at the end of the log)
     cur = (raw - ofs) @ mat.T + vc.added
-    new = cal.apply(series.for_fit())
+    new = calibrated(cal, series, contents)
     R = vc.rotation
     cur_v, new_v = cur @ R.T, new @ R.T
     q = cal.quality
@@ -193,8 +207,11 @@ def vehicle_comparison(series, cal, contents):
     down, tilt = (None, "none")
     if series.sensor == "magnetometer":
         down, tilt = _down(contents, series.time)
-    cmp = compare(cur_v, new_v, inliers=mask,
-                  new_cv_percent=getattr(q, "residual_rms_cv_percent", float("nan")) if q is not None else float("nan"),
+    cv = getattr(q, "residual_rms_cv_percent", float("nan")) if q is not None else float("nan")
+    if cal.offset_terms:  # the quality's cross-validated figure is the plain fit's: take the held-out one of this model
+        held = ((cal.metadata.get("covariates") or {}).get("heldout") or {}).get("covariates_rms_percent")
+        cv = float(held) if held is not None else float("nan")
+    cmp = compare(cur_v, new_v, inliers=mask, new_cv_percent=cv,
                   down=down, tilt=tilt,
                   predicted_error_percent=(getattr(q, "predicted_norm_error_percent", float("nan"))
                                            if q is not None and getattr(q, "prediction_domain", "sphere") != "plane"
@@ -205,7 +222,27 @@ def vehicle_comparison(series, cal, contents):
                                     "units": series.units},
             "compensation_kept": bool(series.compensation is not None), "orientation": vc.orientation,
             "motor_after_matrix": series.metadata.get("motor_after_matrix"), "firmware": contents.firmware,
+            "firmware_version": _version(contents), "limits": _limits(contents),
             "external": vc.external, "comparison": cmp.to_dict()}
+
+
+LIMIT_PARAMETERS = {"ardupilot": ("COMPASS_OFFS_MAX", "COMPASS_CAL_FIT"), "px4": ()}
+
+
+def _limits(contents) -> dict:
+    """The vehicle's own values of the parameters that set its acceptance limits (None: not in the log)."""
+    out = {}
+    for name in LIMIT_PARAMETERS.get(contents.autopilot, ()):
+        v = contents.parameters.get(name)
+        out[name] = float(v) if v is not None and np.isfinite(v) else None
+    return out
+
+
+def _version(contents):
+    from ..io.logs.ardupilot import parse_version
+
+    v = parse_version(contents.firmware) if contents.autopilot == "ardupilot" else None
+    return list(v) if v else None
 
 
 def not_better(vehicle: dict | None) -> str | None:
@@ -227,14 +264,16 @@ KEEP_VERDICTS = ("fine", "this-flight-only")  # the comparison's verdicts that s
 PARAMETER_FORMATS = ("ardupilot", "px4")
 
 
-def keep_current(vehicle: dict | None, fmt: str | None = None) -> str | None:
+def keep_current(vehicle: dict | None, fmt: str | None = None, neither: bool = False) -> str | None:
     """The comparison's advice to keep the vehicle's current calibration (its summary), or None; with
     ``fmt``, only for parameters of the vehicle's own autopilot (an export to another one replaces
-    nothing on this vehicle)."""
-    if not vehicle or (fmt is not None and vehicle.get("autopilot") != fmt):
+    nothing on this vehicle); ``neither``: the verdict that neither calibration holds the field counts
+    too (``export``, where no ``--no-checks`` refusal came first)."""
+    if not isinstance(vehicle, dict) or (fmt is not None and vehicle.get("autopilot") != fmt):
         return None
-    c = vehicle.get("comparison") or {}
-    return c.get("summary") if c.get("verdict") in KEEP_VERDICTS else None
+    c = vehicle.get("comparison") if isinstance(vehicle.get("comparison"), dict) else {}
+    verdicts = KEEP_VERDICTS + (("neither",) if neither else ())
+    return str(c.get("summary")) if c.get("verdict") in verdicts else None
 
 
 def calibrate_series(args, series, contents):
@@ -269,7 +308,7 @@ def orientation_report(series, cal, contents):
     motion = _motion_for(contents)
     if motion is None:
         return None
-    h = cal.apply(series.for_fit())
+    h = calibrated(cal, series, contents)
     try:
         o = estimate(series.time, h, motion.time, motion.gyro, motion.accel)
     except InsufficientDataError as exc:
@@ -334,15 +373,15 @@ def _write_exports(cal_list, outputs, stderr_lines, limits="refuse"):
                 t, w = export(c, fmt, limits=limits)
                 parts.append(t)
                 warns += w
-                changes += parameter_changes(c, t)
+                changes += parameter_changes(c, t, fmt)
             texts.append((out, fmt, "".join(parts), warns, changes))
         else:
             for c in cal_list:
                 path = out.replace("{instance}", str((c.metadata.get("log") or {}).get("instance", 0)))
                 t, w = export(c, fmt, limits=limits)
-                texts.append((path, fmt, t, w, parameter_changes(c, t) if fmt in ("ardupilot", "px4") else []))
-    for path, fmt, text, warns, changes in texts:  # every export was made before the first file is written
-        common.write_output(path, text)
+                texts.append((path, fmt, t, w, parameter_changes(c, t, fmt) if fmt in ("ardupilot", "px4") else []))
+    common.write_outputs([(path, text) for path, _fmt, text, _w, _c in texts])  # all or none
+    for path, fmt, _text, warns, changes in texts:
         stderr_lines.append(f"wrote {path} ({fmt})" + "".join(f"\n  warning: {w}" for w in warns))
         stderr_lines += [f"  {change_text(n, old, new)}" for n, old, new in changes]
 
@@ -451,7 +490,7 @@ def _all_instances(args, contents) -> int:
         # the calibrated vectors in the vehicle frame: the new calibration, else the vehicle's own
         R = s.vehicle.rotation if s.vehicle is not None else np.eye(3)
         if cal is not None:
-            h = cal.apply(s.for_fit()) @ R.T
+            h = calibrated(cal, s, contents) @ R.T
             kinds[label] = "new"
         elif s.vehicle is not None:
             ofs, mat = s.vehicle.current()

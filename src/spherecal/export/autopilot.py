@@ -107,12 +107,87 @@ def _is_acc(cal):
     return cal.sensor == "accelerometer" or physical(cal.units) in ("g", "m/s^2")
 
 
+def _bad(key: str, expected: str, found) -> InputError:
+    shown = repr(found)
+    return InputError(f"metadata.{key}: expected {expected}, found {shown if len(shown) <= 60 else shown[:57] + '...'}: "
+                      "the calibration file was edited or is not spherecal's; fit the log again (or remove the entry)")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) \
+        and bool(np.isfinite(v))
+
+
+def check_metadata(cal: Calibration) -> None:
+    """The metadata an autopilot export reads (``log``, ``vehicle``, ``covariates``,
+    ``orientation``), checked for type before anything is written.
+
+    Raises
+    ------
+    InputError
+        An entry of the wrong type or shape, naming it (exit 2).
+    """
+    md = cal.metadata or {}
+    for key in ("log", "vehicle", "covariates", "orientation"):
+        if md.get(key) is not None and not isinstance(md[key], dict):
+            raise _bad(key, "an object", md[key])
+    log = md.get("log") or {}
+    for key in ("instance", "device_id"):
+        if log.get(key) is not None and (isinstance(log[key], bool) or not isinstance(log[key], int)):
+            raise _bad(f"log.{key}", "a whole number", log[key])
+    cov = md.get("covariates") or {}
+    if cov.get("terms") is not None:
+        if not isinstance(cov["terms"], dict) or not all(isinstance(v, dict) for v in cov["terms"].values()):
+            raise _bad("covariates.terms", "an object of objects", cov["terms"])
+        for name, st in cov["terms"].items():
+            for k in ("mean", "largest_value"):
+                if k in st and not _number(st[k]):
+                    raise _bad(f"covariates.terms.{name}.{k}", "a finite number", st[k])
+    adv = (md.get("orientation") or {}).get("advice")
+    if adv is not None and not (isinstance(adv, list) and all(isinstance(a, str) for a in adv)):
+        raise _bad("orientation.advice", "a list of text lines", adv)
+    veh = md.get("vehicle")
+    if not veh:
+        return
+    if veh.get("autopilot") not in ("ardupilot", "px4"):
+        raise _bad("vehicle.autopilot", "'ardupilot' or 'px4'", veh.get("autopilot"))
+    if isinstance(veh.get("slot"), bool) or not isinstance(veh.get("slot"), int):
+        raise _bad("vehicle.slot", "a whole number", veh.get("slot"))
+    for key in ("external", "motor_after_matrix"):
+        if veh.get(key) is not None and not isinstance(veh[key], bool):
+            raise _bad(f"vehicle.{key}", "true, false or null", veh[key])
+    for key in ("parameters", "limits"):
+        p = veh.get(key)
+        if p is None:
+            continue
+        if not isinstance(p, dict):
+            raise _bad(f"vehicle.{key}", "an object of parameter values", p)
+        for name, v in p.items():
+            if v is not None and not _number(v):
+                raise _bad(f"vehicle.{key}.{name}", "a finite number", v)
+    if veh.get("comparison") is not None:
+        c = veh["comparison"]
+        if not isinstance(c, dict) or not isinstance(c.get("verdict", ""), str) or not isinstance(c.get("summary", ""), str):
+            raise _bad("vehicle.comparison", "an object with a text verdict and summary", c)
+    cur = veh.get("current_calibration")
+    if cur is not None:
+        m = cur.get("matrix") if isinstance(cur, dict) else None
+        try:
+            M = np.asarray(m, dtype=float)
+            ok = M.shape == (3, 3) and bool(np.all(np.isfinite(M))) and abs(np.linalg.det(M)) > 1e-12
+        except (TypeError, ValueError, np.linalg.LinAlgError):
+            ok = False
+        if not ok:
+            raise _bad("vehicle.current_calibration.matrix", "an invertible 3 x 3 matrix", m)
+
+
 def resolve_slot(cal: Calibration, fmt: str, instance=None) -> tuple[int, dict | None, int | None]:
     """(parameter slot, the vehicle's record or None, device id or None) for an export.
 
     The slot is the one the log's vehicle used for this sensor (matched by device id) when the
     calibration was fitted on a log of the same autopilot; else the instance itself."""
     check_instance(fmt, instance)
+    check_metadata(cal)
     md = cal.metadata or {}
     log = md.get("log") if isinstance(md.get("log"), dict) else {}
     veh = md.get("vehicle") if isinstance(md.get("vehicle"), dict) else None
@@ -134,6 +209,16 @@ def resolve_slot(cal: Calibration, fmt: str, instance=None) -> tuple[int, dict |
     if isinstance(recorded, int) and recorded in INSTANCES[fmt]:
         return recorded, None, None
     return 0, None, None
+
+
+def _orientation_lines(cal: Calibration, fmt: str) -> list[str]:
+    """The mounting orientation advice of a log fit, for an export to the log's own autopilot (the
+    advice names that autopilot's parameters) or when the log had no autopilot."""
+    md = cal.metadata or {}
+    veh = md.get("vehicle") or {}
+    if veh and veh.get("autopilot") != fmt:
+        return []
+    return [f"# {safe(ln)}" for ln in (md.get("orientation") or {}).get("advice", [])]
 
 
 def verdict_lines(veh) -> list[str]:
@@ -165,12 +250,13 @@ def _change_lines(rows, veh) -> list[str]:
     return out
 
 
-def parameter_changes(cal: Calibration, text: str) -> list[tuple[str, float | None, float]]:
+def parameter_changes(cal: Calibration, text: str, fmt: str | None = None) -> list[tuple[str, float | None, float]]:
     """(name, the vehicle's value or None, new value) of every parameter an export writes, when the
-    calibration records the vehicle's parameters."""
+    calibration records the parameters of a vehicle of that autopilot (``fmt``)."""
+    check_metadata(cal)
     veh = (cal.metadata or {}).get("vehicle")
     old = veh.get("parameters") if isinstance(veh, dict) else None
-    if not old:
+    if not old or (fmt is not None and veh.get("autopilot") != fmt):
         return []
     out = []
     for name, value in _params(text).items():
@@ -269,7 +355,8 @@ def write_ardupilot(cal: Calibration, instance=None, limits: str = "refuse", **_
         head.append(f"# accelerometer instance {slot} (0-based): corrected = (raw - {p}OFFS) * {p}SCAL per axis, m/s^2")
         rows = [(f"{p}OFFS_{a}", cal.offset[i] * k) for i, a in enumerate("XYZ")]
         rows += [(f"{p}SCAL_{a}", M[i, i] * kc / k) for i, a in enumerate("XYZ")]
-        findings += autopilot_limits.ardupilot_accel([v for _, v in rows[:3]], [v for _, v in rows[3:]], prefix=p)
+        if not w:  # in the autopilot's unit: its limits apply
+            findings += autopilot_limits.ardupilot_accel([v for _, v in rows[:3]], [v for _, v in rows[3:]], prefix=p)
     else:
         k, kc, w = _scales(cal, "mG")
         warn += w
@@ -309,32 +396,52 @@ def write_ardupilot(cal: Calibration, instance=None, limits: str = "refuse", **_
                 "sets it (CompassCalibrator::fix_radius)" if scale != 1.0 else
                 "the fit was not told the local field (--field, --location), so DIA/ODI carry the whole gain to the "
                 "fitted field, as ArduPilot's calibrator leaves it without a GPS fix"))
+            if scale != 1.0 and not veh:
+                head.append(f"# firmware before 4.0 has no COMPASS_SCALE{n}: there write DIA{n}_X/Y/Z = "
+                            + ", ".join(num(S[i, i]) for i in range(3)) + f" and ODI{n}_X/Y/Z = "
+                            + ", ".join(num(v) for v in (S[0, 1], S[0, 2], S[1, 2])) + " (the gain folded in)")
         log = (cal.metadata or {}).get("log") or {}
         first_external = None if not veh else bool(veh.get("external")) and log.get("instance", slot) == 0
-        findings += autopilot_limits.ardupilot_compass([v for _, v in rows[:3]], MAT, scale, cal.field * kc,
-                                                       _fitness(cal, kc), vparams, n, first_external)
+        if not w:  # in milligauss: ArduPilot's limits apply
+            findings += autopilot_limits.ardupilot_compass(
+                [v for _, v in rows[:3]], MAT, scale, cal.field * kc, _fitness(cal, kc),
+                (veh.get("limits") or {}) if veh else None, n, first_external,
+                tuple(veh["firmware_version"]) if veh and veh.get("firmware_version") else None)
         kept = [vparams.get(f"COMPASS_MOT{n}_{a}") for a in "XYZ"]
+        kept_raw = None  # the vehicle's motor compensation the fit kept, in raw mG per unit of its covariate
+        if all(v is not None for v in kept) and any(kept) and vparams.get("COMPASS_MOTCT"):
+            kept_raw = (np.asarray(kept, float) if not after else
+                        np.linalg.solve(np.asarray(veh["current_calibration"]["matrix"], float), np.asarray(kept, float)))
         if kind is not None:
-            # the motor term in raw units per A (per full throttle): 3.5 and older add it before MAT, 3.6+ after
-            mot = -(per * k) if old_fw else -S @ (per * k)
+            fitted = -(per * k)  # the fitted motor term in raw mG per A (per full throttle)
+            if kept_raw is not None:
+                vkind = {1: "throttle", 2: "current"}.get(int(vparams["COMPASS_MOTCT"]))
+                if vkind != kind:
+                    raise InputError(f"to ardupilot: the vehicle compensates its {vkind or 'COMPASS_MOTCT'} "
+                                     f"(COMPASS_MOTCT = {int(vparams['COMPASS_MOTCT'])}) and the fit found a {kind} "
+                                     "term: ArduPilot holds one; fit with --covariates "
+                                     f"{vkind or 'current'} (or set COMPASS_MOTCT = 0 and log again)")
+                fitted = fitted + kept_raw  # the fit saw the readings with the vehicle's compensation applied
+                head.append(f"# COMPASS_MOT{n}: the vehicle's motor compensation plus the term the fit found on top of it")
+            # 3.5 and older add it before MAT, 3.6+ after
+            mot = fitted if old_fw else S @ fitted
             unit = "A" if kind == "current" else "unit of throttle (0..1)"
             head.append(f"# motor compensation: COMPASS_MOT{n} * {kind} (COMPASS_MOTCT {2 if kind == 'current' else 1}) "
                         f"added {'before' if old_fw else 'after'} MAT, milligauss per {unit}")
             rows.append(("COMPASS_MOTCT", 2 if kind == "current" else 1))
             rows += [(f"COMPASS_MOT{n}_{a}", mot[i]) for i, a in enumerate("XYZ")]
             if after is None:
-                alt = -(per * k)
+                alt = fitted
                 head.append(f"# firmware 3.5 and older add the motor term before MAT (and have no COMPASS_SCALE{n}): "
                             "there COMPASS_MOT" + n + "_X/Y/Z = " + ", ".join(num(v) for v in alt))
             if np.abs(mot).max() > MOT_LIMIT_MG:
                 warn.append(f"the motor compensation ({np.abs(mot).max():.4g} mG per {unit}) exceeds what ArduPilot holds "
                             f"(COMPASS_MOT range +-{MOT_LIMIT_MG:g}): move the compass away from the power wiring")
-        elif all(v is not None for v in kept) and any(kept):
+        elif kept_raw is not None:
             if after:
                 # 3.6+ adds COMPASS_MOT after MAT: the compensation the fit kept, MAT_old^-1 MOT in raw units, needs
                 # MOT' = MAT_new MAT_old^-1 MOT with the new matrix (AP_Compass_Backend::correct_field)
-                cur = np.asarray(((veh or {}).get("current_calibration") or {}).get("matrix"), dtype=float)
-                mot = S @ np.linalg.solve(cur, np.asarray(kept, dtype=float))
+                mot = S @ kept_raw
                 rows += [(f"COMPASS_MOT{n}_{a}", mot[i]) for i, a in enumerate("XYZ")]
                 head.append(f"# COMPASS_MOT{n}_* rewritten for the new matrix: firmware 3.6+ adds it after MAT, so the "
                             "motor compensation the fit kept is MAT_new * MAT_vehicle^-1 * COMPASS_MOT (COMPASS_MOTCT "
@@ -343,10 +450,14 @@ def write_ardupilot(cal: Calibration, instance=None, limits: str = "refuse", **_
                 head.append(f"# COMPASS_MOT{n}_* and COMPASS_MOTCT are left as they are (the fit kept the vehicle's "
                             "motor compensation, which firmware 3.5 and older add before MAT)")
     _check_rows("ardupilot", rows)
-    warn += autopilot_limits.settle(findings, "ardupilot", limits, context=[x for x in warn if "physical unit" in x])
+    if w:
+        warn.append("ArduPilot's acceptance limits (spherecal.export.limits) were not checked: the numbers are not in "
+                    "its unit")
+    warn += autopilot_limits.settle(findings, "ardupilot", limits, sensor="accelerometer" if _is_acc(cal) else
+                                    "magnetometer")
     head += verdict_lines(veh)
     head += _change_lines(rows, veh)
-    head += [f"# {ln}" for ln in ((cal.metadata or {}).get("orientation") or {}).get("advice", [])]
+    head += _orientation_lines(cal, "ardupilot")
     head += [f"# warning: {w}" for w in warn]
     body = [f"{name},{num(v)}" for name, v in rows]
     return "\n".join(head + body) + "\n", warn
@@ -426,9 +537,22 @@ def write_px4(cal: Calibration, instance=None, limits: str = "refuse", **_):
         rows += [(f"{p}{a}OFF", offset[i] * k) for i, a in enumerate("XYZ")]
         rows += [(f"{p}{a}SCALE", S[i, i]) for i, a in enumerate("XYZ")]
         rows += [(f"{p}XODIAG", S[0, 1]), (f"{p}YODIAG", S[0, 2]), (f"{p}ZODIAG", S[1, 2])]
-        findings += autopilot_limits.px4_mag([v for _, v in rows[:3]], S, cal.field * kc, prefix=p)
+        if not w:  # in gauss: PX4's limits apply
+            findings += autopilot_limits.px4_mag([v for _, v in rows[:3]], S, cal.field * kc, prefix=p)
+        vpar = (veh or {}).get("parameters") or {}
+        kept = [vpar.get(f"{p}{a}COMP") for a in "XYZ"]
+        vtyp = int(vpar.get("CAL_MAG_COMP_TYP") or 0)
         if kind is not None:
             comp = -per * k * (1000.0 if kind == "current" else 1.0)
+            if vtyp and all(v is not None for v in kept) and any(kept):
+                if vtyp != (2 if kind == "current" else 1):
+                    raise InputError(f"to px4: the vehicle compensates with CAL_MAG_COMP_TYP = {vtyp} ("
+                                     + {1: "throttle", 2: "battery 0 current", 3: "battery 1 current"}.get(vtyp, "?")
+                                     + f") and the fit found a {kind} term: PX4 holds one; fit with --covariates "
+                                     + ("throttle" if vtyp == 1 else "current (battery 0)") + " or set "
+                                     "CAL_MAG_COMP_TYP = 0 and log again")
+                comp = comp + np.asarray(kept, float)  # the fit saw the readings with the vehicle's COMP applied
+                head.append(f"# {p}xCOMP: the vehicle's power compensation plus the term the fit found on top of it")
             head.append(f"# power compensation: corrected = S * ((raw + COMP * power) - OFF), CAL_MAG_COMP_TYP "
                         f"{2 if kind == 'current' else 1}: power = "
                         + ("battery current in kA, COMP in gauss per kA" if kind == "current" else
@@ -438,13 +562,15 @@ def write_px4(cal: Calibration, instance=None, limits: str = "refuse", **_):
         elif any(k_.endswith("COMP") and v for k_, v in ((veh or {}).get("parameters") or {}).items()):
             head.append(f"# {p}XCOMP/YCOMP/ZCOMP are left as they are (the fit kept the vehicle's power compensation)")
     _check_rows("px4", rows)
-    warn += autopilot_limits.settle(findings, "px4", limits, context=[x for x in warn if "physical unit" in x])
+    if w:
+        warn.append("PX4's acceptance limits (spherecal.export.limits) were not checked: the numbers are not in its unit")
+    warn += autopilot_limits.settle(findings, "px4", limits, sensor="accelerometer" if _is_acc(cal) else "magnetometer")
     head += verdict_lines(veh)
     head += _change_lines(rows, veh)
     if dev is not None:
         head.append(f"# slot {slot} is the one whose {p}ID equals the sensor's device id {dev}")
         rows.insert(0, (f"{p}ID", dev))
-    head += [f"# {ln}" for ln in ((cal.metadata or {}).get("orientation") or {}).get("advice", [])]
+    head += _orientation_lines(cal, "px4")
     head += [f"# warning: {w}" for w in warn]
     ints = [name.endswith("_ID") or name == "CAL_MAG_COMP_TYP" for name, _ in rows]
     body = [f"1\t1\t{name}\t{int(v) if i else num(v)}\t{6 if i else 9}" for (name, v), i in zip(rows, ints)]

@@ -72,8 +72,9 @@ def _f(v) -> str:
     return f"{float(v):.5g}"
 
 
-def ardupilot_compass(ofs, mat, scale: float, field_mg: float, fitness_mg: float | None, vparams: dict,
-                      slot_suffix: str = "", first_external: bool | None = None) -> list[Finding]:
+def ardupilot_compass(ofs, mat, scale: float, field_mg: float, fitness_mg: float | None, limits: dict | None,
+                      slot_suffix: str = "", first_external: bool | None = None,
+                      version: tuple | None = None) -> list[Finding]:
     """The limits of ArduPilot's compass calibrator and pre-arm checks (module docstring).
 
     Parameters
@@ -83,29 +84,36 @@ def ardupilot_compass(ofs, mat, scale: float, field_mg: float, fitness_mg: float
     mat : array_like, shape (3, 3)
         The DIA/ODI matrix as written.
     scale : float
-        COMPASS_SCALEn as written (1 when none is).
+        COMPASS_SCALEn as written (1 when none is): the calibrator's radius is ``field_mg / scale``.
     field_mg : float
-        The corrected field's strength (mG).
+        The corrected field's strength (mG), ``|MAT scale (raw + OFS)|``.
     fitness_mg : float or None
         The RMS residual of the fit (mG); None: not checked.
-    vparams : dict
-        The vehicle's parameters from the log (COMPASS_OFFS_MAX, COMPASS_CAL_FIT), possibly empty.
+    limits : dict or None
+        The vehicle's COMPASS_OFFS_MAX and COMPASS_CAL_FIT from its log (a value None: the log does not
+        hold it); None: no log (4.x defaults).
     slot_suffix : str
         "", "2" or "3".
     first_external : bool or None
         The compass is the first and external (the calibrator's tolerance), False: another; None:
         unknown (the larger tolerance, an internal compass's).
+    version : tuple or None
+        The log's firmware (major, minor): before 3.5 there was no COMPASS_OFFS_MAX, and the pre-arm
+        check used a fixed 600 mG.
     """
     out = []
     n = slot_suffix
     ofs = np.asarray(ofs, float)
     mat = np.asarray(mat, float)
-    if "COMPASS_OFFS_MAX" in vparams and vparams["COMPASS_OFFS_MAX"] is not None:
-        omax, why = float(vparams["COMPASS_OFFS_MAX"]), "the vehicle's COMPASS_OFFS_MAX"
-    elif vparams:
-        omax, why = AP_OFFS_MAX_BEFORE_PARAMETER, "the fixed limit of a firmware without COMPASS_OFFS_MAX"
+    lim = limits or {}
+    if lim.get("COMPASS_OFFS_MAX") is not None:
+        omax, why = float(lim["COMPASS_OFFS_MAX"]), "the vehicle's COMPASS_OFFS_MAX"
+    elif version is not None and tuple(version) < (3, 5):
+        omax, why = AP_OFFS_MAX_BEFORE_PARAMETER, (f"the fixed limit of firmware {version[0]}.{version[1]}, "
+                                                   "before COMPASS_OFFS_MAX")
     else:
-        omax, why = AP_OFFS_MAX_DEFAULT, "COMPASS_OFFS_MAX's default in firmware 4.x"
+        omax, why = AP_OFFS_MAX_DEFAULT, ("COMPASS_OFFS_MAX's default in firmware 4.x" + (
+            "; the log does not hold the vehicle's value" if limits is not None else ""))
     length = float(np.linalg.norm(ofs))
     if length > omax:
         out.append(Finding("ArduPilot", "pre-arm check 'Compass offsets too high'",
@@ -116,13 +124,13 @@ def ardupilot_compass(ofs, mat, scale: float, field_mg: float, fitness_mg: float
         out.append(Finding("ArduPilot", "its calibrator fails the fit",
                            f"COMPASS_OFS{n}_{'XYZ'[worst]} = {_f(ofs[worst])} mG, |offset| must stay below {_f(omax)} "
                            f"({why})", "CompassCalibrator.cpp, fit_acceptable", True))
-    strength = float(field_mg) * float(scale)
+    strength = float(field_mg)
     lo, hi = AP_FIELD_PREARM
     if not lo <= strength <= hi:
         out.append(Finding("ArduPilot", "pre-arm check 'Check mag field'",
                            f"the corrected field would be {_f(strength)} mG, outside {lo:g}..{hi:g} mG",
                            "AP_Arming.cpp, AP_Arming::compass_checks", True))
-    radius = float(field_mg)
+    radius = float(field_mg) / float(scale)
     if not AP_RADIUS[0] < radius < AP_RADIUS[1]:
         out.append(Finding("ArduPilot", "its calibrator fails the fit",
                            f"the field radius {_f(radius)} mG is outside {AP_RADIUS[0]:g}..{AP_RADIUS[1]:g} mG",
@@ -138,7 +146,7 @@ def ardupilot_compass(ofs, mat, scale: float, field_mg: float, fitness_mg: float
             out.append(Finding("ArduPilot", "its calibrator fails the fit", f"{name} = {_f(v)}, |ODI| must stay below 1",
                                "CompassCalibrator.cpp, fit_acceptable", True))
     if fitness_mg is not None and np.isfinite(fitness_mg):
-        tol = vparams.get("COMPASS_CAL_FIT")
+        tol = lim.get("COMPASS_CAL_FIT")
         tol, twhy = (float(tol), "the vehicle's COMPASS_CAL_FIT") if tol is not None else (AP_CAL_FIT_DEFAULT,
                                                                                          "COMPASS_CAL_FIT's default")
         if first_external is not True:
@@ -191,7 +199,8 @@ def px4_mag(ofs, S, field_g: float, prefix: str = "CAL_MAG0_") -> list[Finding]:
     return out
 
 
-def settle(findings: list[Finding], fmt: str, limits: str = "refuse", context: list[str] | None = None) -> list[str]:
+def settle(findings: list[Finding], fmt: str, limits: str = "refuse", context: list[str] | None = None,
+           sensor: str = "magnetometer") -> list[str]:
     """The warnings of an export's findings; with ``limits="refuse"`` a refusal is raised instead.
 
     Parameters
@@ -202,8 +211,9 @@ def settle(findings: list[Finding], fmt: str, limits: str = "refuse", context: l
     limits : {"refuse", "warn"}
         ``"warn"`` (``--force``) writes what the autopilot would refuse, saying so in the file.
     context : list of str, optional
-        What the export already warns about that explains a refusal (a raw unit the autopilot does
-        not read), put before the refusal's text.
+        What the export already warns about that explains a refusal, added to its text.
+    sensor : str
+        For the advice.
 
     Returns
     -------
@@ -221,9 +231,11 @@ def settle(findings: list[Finding], fmt: str, limits: str = "refuse", context: l
         raise InsufficientDataError(
             f"to {fmt}: {who} would refuse this calibration: " + "; ".join(f.text() for f in refused)
             + "".join(f" (note: {c})" for c in context or [])
-            + ". Nothing written. Calibrate again away from iron and power wiring (an offset that large, or a "
-            "residual that large, means the compass sees its surroundings), check the units, or write it anyway "
-            "with --force", reasons=("autopilot",))
-    out = [f"{f.autopilot} would refuse this (written with --force): {f.text()}" for f in refused]
+            + ". Nothing written. " + (
+                "Calibrate again away from iron and power wiring (an offset that large, or a residual that large, "
+                "means the compass sees its surroundings), check the units" if sensor == "magnetometer" else
+                "Check the units and the sensor's range setting, and record still poses again")
+            + ", or write it anyway with --force", reasons=("autopilot",))
+    out = [f"{f.autopilot} would refuse this (written with --force or --no-checks): {f.text()}" for f in refused]
     out += [f"{f.autopilot}: {f.text()}" for f in findings if not f.refuse]
     return out

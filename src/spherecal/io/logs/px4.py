@@ -221,6 +221,8 @@ def _series_of(kind, topic, mid, d, params, power, raw_topics, label_units):
                    f"CAL_{'MAG' if kind == 'magnetometer' else 'ACC'}{slot}_* (slot matched by device id {dev})")
             src = MAG_SOURCE if kind == "magnetometer" else ACC_SOURCE
         pn = {v: params.get(v) for k, v in N.items() if k != "ID" and k != "ROT" and params.get(v) is not None}
+        if kind == "magnetometer" and params.get("CAL_MAG_COMP_TYP") is not None:
+            pn["CAL_MAG_COMP_TYP"] = params.get("CAL_MAG_COMP_TYP")
         formula = ("h = R * S * ((raw + power * COMP) - OFF)" if kind == "magnetometer"
                    else "a = R * ((raw - OFF) .* SCALE)")
         vc = VehicleCorrection("px4", "compass" if kind == "magnetometer" else "accelerometer", slot, offset, M,
