@@ -7,12 +7,13 @@ a warning. The limits, in the autopilot's units (milligauss for ArduPilot, gauss
 ArduPilot compass
     * pre-arm (``libraries/AP_Arming/AP_Arming.cpp``, ``AP_Arming::compass_checks``): "Compass
       offsets too high" when the *length* of COMPASS_OFSn exceeds COMPASS_OFFS_MAX (the vehicle's
-      value from the log; else ``AP_COMPASS_OFFSETS_MAX_DEFAULT`` = 1800 of firmware 4.x; a vehicle
-      whose parameters lack COMPASS_OFFS_MAX predates it (2017) and checks a fixed 600); "Check mag
-      field" when the corrected field's strength is outside ``AP_ARMING_COMPASS_MAGFIELD_MIN`` = 185
-      .. ``MAX`` = 875 mG.
+      value from the log; else ``AP_COMPASS_OFFSETS_MAX_DEFAULT`` = 1800 of firmware 4.x; firmware
+      before 3.5, which predates the parameter (ArduPilot PR 5968, 2017), checks a fixed 600); "Check
+      mag field" when the corrected field's strength ``|MAT SCALE (raw + OFS)|`` is outside
+      ``AP_ARMING_COMPASS_MAGFIELD_MIN`` = 185 .. ``MAX`` = 875 mG.
     * its calibrator (``libraries/AP_Compass/CompassCalibrator.cpp``, ``fit_acceptable``): radius
-      150 < r < 950 mG (FIELD_RADIUS_MIN/MAX), each ``|offset| < COMPASS_OFFS_MAX``,
+      150 < r < 950 mG (FIELD_RADIUS_MIN/MAX; the radius DIA/ODI are fitted to, the field over
+      COMPASS_SCALE), each ``|offset| < COMPASS_OFFS_MAX``,
       ``0.2 < diag < 5``, ``|offdiag| < 1`` and a fitness (the mean squared residual
       ``(r - |W (s + o)|)^2``) of at most COMPASS_CAL_FIT squared, i.e. an RMS residual of at most
       COMPASS_CAL_FIT mG (default 16, ``AP_COMPASS_CALIBRATION_FITNESS_DEFAULT``); only the first
@@ -29,6 +30,9 @@ PX4 magnetometer (``src/modules/commander/mag_calibration.cpp``, ``check_calibra
     an offset above ``MAG_MAX_OFFSET_LEN`` = 1.3 gauss on any axis ("large offsets": the sensor
     saturates in some directions). CAL_MAGn_xSCALE outside its parameter range 0.1 .. 3.0 is a
     warning too. PX4's accelerometer calibration limits are not checked here.
+
+Numbers that are not in the autopilot's unit (a calibration in counts) cannot be judged: the
+export then says that the limits were not checked.
 """
 
 from __future__ import annotations
