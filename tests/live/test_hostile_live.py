@@ -183,3 +183,40 @@ def test_a_refit_on_absurd_readings_reports_instead_of_stopping():
     s.refit(final=True)
     d = s.sensors["magnetometer"]
     assert d.cal is None and "outside the range" in d.fit_error
+
+
+def test_export_the_autopilot_would_refuse_is_422_with_the_reason(tmp_path):
+    """/api/export answers a calibration the target refuses (spherecal.export.limits: a 2150 mG offset is above
+    ArduPilot's COMPASS_OFFS_MAX) with 422 and the reason; force=1 writes it with the finding in the file."""
+    import numpy as np
+
+    from spherecal import Calibration
+
+    tiny = tmp_path / "tiny.csv"
+    tiny.write_text("mx,my,mz\n" + "\n".join(f"{i},{-i},{2 * i}" for i in range(1, 30)) + "\n")
+    session = LiveSession(folder=tmp_path / "sessions")
+    server = LiveServer(session, ReplaySource(tiny, rate=1000), refit_every=1e6)
+
+    async def scenario():
+        await server.start()
+        base = f"http://127.0.0.1:{server.port}"
+        tok = {"token": server.token, "sensor": "magnetometer", "format": "ardupilot"}
+        try:
+            t0 = time.time()
+            while session.sensors.get("magnetometer") is None:
+                await asyncio.sleep(0.05)
+                assert time.time() - t0 < 30
+            session.sensors["magnetometer"].cal = Calibration((-2150.0, 0, 0), np.eye(3), 500.0, sensor="magnetometer",
+                                                              units="mG")
+            async with aiohttp.ClientSession() as http:
+                async with http.get(f"{base}/api/export", params=tok) as r:
+                    refused = (r.status, await r.text())
+                async with http.get(f"{base}/api/export", params={**tok, "force": "1"}) as r:
+                    forced = (r.status, await r.text())
+            return refused, forced
+        finally:
+            await server.stop()
+
+    refused, forced = asyncio.run(scenario())
+    assert refused[0] == 422 and "Compass offsets too high" in refused[1] and "--force" in refused[1]
+    assert forced[0] == 200 and "COMPASS_OFS_X,2150" in forced[1] and "ArduPilot would refuse this" in forced[1]

@@ -117,17 +117,13 @@ def test_live_replay_end_to_end(browser, tmp_path, cli_fit):
         # a download in another ecosystem's format
         st, body = get(f"{base}api/export?token={token}&sensor=magnetometer&format=c")
         assert st == 200 and b"spherecal_matrix[3][3]" in body
-        # this sensor's readings are counts: PX4's calibration would refuse the radius (exit 3 in the CLI, 422 here)
+        # this sensor's readings are counts: PX4's limits (in gauss) cannot be judged, and the file says so
         st, body = get(f"{base}api/export?token={token}&sensor=magnetometer&format=px4")
-        assert st == 422 and b"sphere radius invalid" in body and b"--force" in body
-        st, body = get(f"{base}api/export?token={token}&sensor=magnetometer&format=px4&force=1")
-        assert st == 200 and b"CAL_MAG0_XOFF" in body and b"PX4 would refuse this" in body
+        assert st == 200 and b"CAL_MAG0_XOFF" in body and b"limits (spherecal.export.limits) were not checked" in body
         page.select_option("#fmt", "px4")
-        page.click("#download")  # the page shows the refusal instead of downloading an error text
-        page.wait_for_function("() => document.getElementById('msg').textContent.includes('sphere radius invalid')",
+        page.click("#download")  # fetched, saved as a file, and its warnings said
+        page.wait_for_function("() => document.getElementById('msg').textContent.includes('were not checked')",
                                timeout=10000)
-        # the refused request is the one resource error the browser reports (its status, 422, is the answer)
-        errors[:] = [e for e in errors if "status of 422" not in e]
         assert errors == [] and outside == []
         page.close()
     finally:
