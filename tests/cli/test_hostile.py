@@ -208,6 +208,13 @@ def _check_evil_c(w, out, err):
     assert "\nCOMPASS_OFS_X" not in out
 
 
+def _check_u16(w, out, err):
+    from spherecal.io import read
+
+    strict_json(out)
+    assert np.array_equal(read(w / "u16.csv").xyz, read(w / "rec.csv").xyz)
+
+
 def _check_bom(w, out, err):
     from spherecal.io import read
 
@@ -236,7 +243,7 @@ CASES = [
     Case("fit-stream-1e300", "fit {w}/big.csv --stream", 2, r"outside the range"),
     Case("fit-stream-1e-300", "fit {w}/tiny.csv --stream", 2, r"outside the range"),
     Case("fit-binary", "fit {w}/bin.dat", 2, r"binary file of unknown format"),
-    Case("fit-utf16", "fit {w}/u16.csv", 2, r"UTF-16 text.*save it as UTF-8"),
+    Case("fit-utf16-read-as-utf8", "fit {w}/u16.csv --json", 0, r"UTF-16 text, read as UTF-8", check=_check_u16),
     Case("fit-utf8-bom-reads-like-utf8", "fit {w}/bom.csv --json", 0, r"^$", check=_check_bom),
     Case("fit-empty", "fit {w}/empty.csv", 2, r"no data found"),
     Case("fit-header-only", "fit {w}/headeronly.csv", 2, r"no data found"),

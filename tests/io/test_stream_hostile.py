@@ -46,8 +46,8 @@ def _cli(path, *extra, lazy, block, monkeypatch, capsys):
     real = text.iter_blocks
     seen = []
 
-    def blocks(info, block_bytes=None, progress=None, lazy_columns=None):
-        for b in real(info, block, progress, lazy_columns=lazy_columns if lazy else None):
+    def blocks(info, block_bytes=None, progress=None, lazy_columns=None, **kw):
+        for b in real(info, block, progress, lazy_columns=lazy_columns if lazy else None, **kw):
             seen.append(isinstance(b, text.LazyBlock))
             yield b
 
@@ -256,12 +256,12 @@ def test_file_changing_between_passes_cli(tmp_path, counts, monkeypatch, capsys)
     real = text.iter_blocks
     passes = []
 
-    def blocks(info, block_bytes=None, progress=None, lazy_columns=None):
+    def blocks(info, block_bytes=None, progress=None, lazy_columns=None, **kw):
         passes.append(1)
         if len(passes) == 2:
             with open(p, "a") as fh:
                 fh.write("\n".join(_lines(counts[:2000].tolist())) + "\n12,34\n")
-        yield from real(info, 1 << 12, progress, lazy_columns=lazy_columns)
+        yield from real(info, 1 << 12, progress, lazy_columns=lazy_columns, **kw)
 
     monkeypatch.setattr(text, "iter_blocks", blocks)
     rc = main(["fit", str(p), "--stream", "--json", "--quiet"])

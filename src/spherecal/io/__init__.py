@@ -29,7 +29,7 @@ import numpy as np
 
 from ..errors import InputError
 from .. import axes as axes_mod
-from . import logs, serial_lines, text
+from . import logs, serial_lines, sources, text
 
 STREAM_BYTES = 64 << 20  # text files larger than this are streamed by the command line
 FORMATS = ("text", "serial", "npy", "parquet", "ulog", "dataflash", "tlog", "rosbag")
@@ -198,6 +198,7 @@ def sha256(path: str | Path) -> str:
     str
         64 hexadecimal digits.
     """
+    path = sources.readable(path)
     p = Path(path)
     h = hashlib.sha256()
     files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
@@ -226,6 +227,7 @@ def detect_format(path: str | Path) -> str:
         Missing, a folder that is not a ROS 2 bag, an extension that does not match the content,
         UTF-16 text, or a binary file of unknown format.
     """
+    path = sources.readable(path)
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: no such file")
@@ -352,6 +354,7 @@ def check_format(path: str | Path, fmt: str) -> None:
     InputError
         An unknown format, or a file that does not start like one (with the format it looks like).
     """
+    path = sources.readable(path)
     if fmt not in FORMATS:
         raise InputError(f"format: expected one of {', '.join(FORMATS)}, found {fmt!r}")
     if fmt in ("text", "serial"):
@@ -404,6 +407,7 @@ def load_log(path: str | Path, *, format: str | None = None,
     InputError
         Not a log, or a log whose corrections cannot be undone (the message says what is missing).
     """
+    path = sources.readable(path)
     if format is not None:
         check_format(path, format)
     fmt = format or detect_format(path)
@@ -494,6 +498,7 @@ def read(path: str | Path, *, columns: str | list | None = None, sensor: str | N
         The file is missing, of another format than given, or cannot be read as asked; the
         message names the file (and the line) and what to do.
     """
+    path = sources.readable(path)
     if format is not None:
         check_format(path, format)
     fmt = format or detect_format(path)
@@ -512,12 +517,20 @@ def read(path: str | Path, *, columns: str | list | None = None, sensor: str | N
         rec = Recording(t.xyz, t.time, str(path), "text", t.column_names, meta)
         if columns is None:
             rec.notes += text.column_notes(t.info, t.columns)
+        skipped, partial = t.info.skipped
+        if skipped or partial:
+            names = ",".join(t.column_names)
+            rec.notes.append(f"{path}: {skipped + partial} rows without {names} were skipped"
+                             + (f" ({partial} with only some of them)" if partial else "")
+                             + " (rows of another sensor, or a logger that writes this one less often)")
     else:
         contents = logs.load(path, fmt, params)
         rec = recording_of(contents.select(sensor, instance, topic), path, fmt, contents, instance)
     if axes is not None:
         rec.xyz = axes_mod.remap(rec.xyz, axes)
         rec.axes = axes_mod.canonical(axes)
+    if sources.note_for(path):
+        rec.notes.insert(0, sources.note_for(path))
     return rec
 
 
@@ -534,6 +547,7 @@ def find_columns(path: str | Path, kind: str) -> str | None:
     str or None
         ``"gx,gy,gz"``-style names, or None when the file is not text or has no such triplet.
     """
+    path = sources.readable(path)
     if detect_format(path) != "text":
         return None
     info = text.sniff(path)
@@ -561,6 +575,7 @@ def covariate_columns(path: str | Path) -> list[str]:
     list of str
         Their names as the header spells them (empty when the file is not text or has none).
     """
+    path = sources.readable(path)
     if detect_format(path) != "text":
         return []
     try:
@@ -598,6 +613,7 @@ def stream(path: str | Path, *, columns: str | list | None = None, sensor: str |
     InputError
         As for :func:`read`.
     """
+    path = sources.readable(path)
     if format is not None:
         check_format(path, format)
     fmt = format or detect_format(path)

@@ -8,7 +8,10 @@
   accelerometer triplet);
 * ``#`` comment lines and blank lines are skipped; any other bad line is an
   :class:`~spherecal.errors.InputError` naming the file and its line number;
-* the file is read in blocks (``iter_blocks``), never whole, so memory does not grow with it.
+* the file is read in blocks (``iter_blocks``), never whole, so memory does not grow with it;
+* files of numbers only take the fast path (:func:`_parse_decimal`, pyarrow, numpy); the others
+  (text columns, ISO time stamps, empty fields, a delimiter closing each line, decimal commas) are
+  read by :mod:`spherecal.io.loose` with Python's :mod:`csv` module.
 """
 
 from __future__ import annotations
@@ -28,11 +31,13 @@ from ..errors import InputError
 
 _DELIMS = (",", ";", "\t", None)  # None: runs of white space
 _SNIFF_BYTES = 1 << 16
+_SNIFF_MAX_BYTES = 1 << 24  # a settings dump or 30 000 columns before the first data lines
 _BLOCK_BYTES = 1 << 22
 _MIN_RUN = 3
 _AXIS_RE = re.compile(r"(?<![a-z])([xyz])(?![a-z])|(?<=[a-z])([xyz])$|^([xyz])(?=[a-z_])", re.I)
 TIME_NAMES = ("t", "time", "t_s", "timestamp", "time_s", "ts", "seconds", "t_ms", "time_ms", "millis", "timestamp_ms",
-              "t_us", "time_us", "timestamp_us", "micros", "t_ns", "time_ns", "timestamp_ns")
+              "t_us", "time_us", "timestamp_us", "micros", "t_ns", "time_ns", "timestamp_ns", "datetime", "date_time",
+              "utc", "utc_time", "time_utc")
 
 
 @dataclass
@@ -46,6 +51,10 @@ class TableInfo:
     data_line: int  # 1-based number of the first data line
     data_offset: int  # byte offset of the first data line
     metadata: dict = field(default_factory=dict)
+    loose: bool = False  # read row by row (spherecal.io.loose): text columns, empty fields, decimal commas...
+    decimal: str = "."
+    trailing: bool = False  # a delimiter closes every line
+    skipped: tuple = (0, 0)  # loose rows without x, y, z (all empty, some empty), counted once read
 
     def describe_columns(self) -> str:
         if self.header:
@@ -69,13 +78,30 @@ def _numeric(tokens: list[str]) -> bool:
 
 
 def sniff(path) -> TableInfo:
-    """Find delimiter, header, metadata and the first data line of a text file."""
+    """Find delimiter, header, metadata and the first data line of a text file (the first 64 kB,
+    and up to 16 MB when its first lines are longer: a settings dump, thousands of columns); lines
+    of numbers only, else the loose layout of :func:`spherecal.io.loose.sniff_loose`."""
     p = Path(path)
-    try:
-        with open(p, "rb") as fh:
-            head = fh.read(_SNIFF_BYTES)
-    except OSError as exc:
-        raise InputError(f"{p}: cannot open the file ({exc.strerror})") from exc
+    size = _SNIFF_BYTES
+    while True:
+        try:
+            with open(p, "rb") as fh:
+                head = fh.read(size)
+        except OSError as exc:
+            raise InputError(f"{p}: cannot open the file ({exc.strerror})") from exc
+        try:
+            return _sniff(p, head, size)
+        except _NoData:
+            if len(head) < size or size >= _SNIFF_MAX_BYTES or head.count(b"\n") >= 2000:
+                raise
+        size *= 4
+
+
+class _NoData(InputError):
+    """No data lines in the first bytes read (more may be read)."""
+
+
+def _sniff(p: Path, head: bytes, window: int) -> TableInfo:
     if b"\x00" in head:
         raise InputError(f"{p}: this is a binary file, expected text with one reading per line "
                          "(for flight logs and bags see the readers in spherecal.io)")
@@ -85,7 +111,7 @@ def sniff(path) -> TableInfo:
     bom = 3 if head.startswith(b"\xef\xbb\xbf") else 0  # Excel's "CSV UTF-8" starts with a byte-order mark
     text = head[bom:].decode("utf-8", errors="replace")
     lines = text.splitlines(keepends=True)
-    if len(head) == _SNIFF_BYTES and lines and not lines[-1].endswith(("\n", "\r")):
+    if len(head) == window and lines and not lines[-1].endswith(("\n", "\r")):
         lines = lines[:-1]  # truncated by the sniff window
     stripped = [ln.strip() for ln in lines]
     best = None
@@ -109,15 +135,32 @@ def sniff(path) -> TableInfo:
                     break
             else:
                 run_start, width, run = None, None, 0
-        if run_start is not None and run >= min(_MIN_RUN, sum(t is not None for t in toks[run_start:])):
+        lines_left = sum(t is not None for t in toks[run_start:]) if run_start is not None else 0
+        tiny = sum(t is not None for t in toks) <= _MIN_RUN + 1  # a short run only in a file of a few lines
+        if run_start is not None and (run >= _MIN_RUN or (tiny and run >= lines_left)):
             cand = (run_start, width, delim)
             if best is None or cand[0] < best[0] or (cand[0] == best[0] and cand[1] > best[1]):
                 best = cand
     if best is None:
-        raise InputError(
-            f"{p}: no data found: expected lines of at least 3 numbers separated by commas, semicolons, "
-            "tabs or spaces (optionally under a header line)"
-        )
+        from .loose import sniff_loose
+
+        lay = sniff_loose(stripped, TIME_NAMES)
+        if lay is None:
+            raise _NoData(
+                f"{p}: no data found: expected lines with at least 3 columns of numbers separated by commas, "
+                "semicolons, tabs or spaces (optionally under a header line; text columns, time stamps and empty "
+                "fields may stand beside them)" + _mixed_delimiters(stripped))
+        start = lay["start"]
+        meta = {}
+        for i in range(start):
+            s = stripped[i]
+            if s and not s.startswith("#"):
+                toks = _split(s, lay["delimiter"])
+                if len(toks) >= 2 and toks != lay["header"]:
+                    meta[toks[0]] = toks[1] if len(toks) == 2 else toks[1:]
+        offset = bom + sum(len(ln.encode("utf-8", errors="replace")) for ln in lines[:start])
+        return TableInfo(str(p), lay["delimiter"], lay["width"], lay["header"], start + 1, offset, meta, loose=True,
+                         decimal=lay["decimal"], trailing=lay["trailing"])
     start, width, delim = best
     header = None
     meta = {}
@@ -133,6 +176,24 @@ def sniff(path) -> TableInfo:
             meta[toks[0]] = toks[1] if len(toks) == 2 else toks[1:]
     offset = bom + sum(len(ln.encode("utf-8", errors="replace")) for ln in lines[:start])
     return TableInfo(str(p), delim, width, header, start + 1, offset, meta)
+
+
+def _mixed_delimiters(stripped: list[str]) -> str:
+    """'; the lines use different delimiters (...)' when lines of numbers split on different ones."""
+    uses: dict = {}
+    for i, s in enumerate(stripped[:400]):
+        if not s or s.startswith("#"):
+            continue
+        for d in _DELIMS:
+            t = _split(s, d)
+            if len(t) >= 3 and _numeric(t):
+                uses.setdefault(d, []).append(i + 1)
+                break
+    if len(uses) < 2:
+        return ""
+    parts = [f"{_delim_name(d)} on lines {', '.join(map(str, ln[:3]))}{'...' if len(ln) > 3 else ''}"
+             for d, ln in uses.items()]
+    return f"; the lines use different delimiters ({'; '.join(parts)}): write one delimiter throughout the file"
 
 
 def _axis_key(name: str):
@@ -585,7 +646,7 @@ class LazyBlock:
 
 
 def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: ProgressCallback | None = None,
-                lazy_columns=None) -> Iterator[np.ndarray]:
+                lazy_columns=None, columns=None, extra=()) -> Iterator[np.ndarray]:
     """Yield (k, n_columns) float arrays of consecutive data rows.
 
     Parameters
@@ -600,6 +661,9 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
     lazy_columns : list of int, optional
         Yield each block as a :class:`LazyBlock` of these columns (parsed when its rows are asked
         for) instead of parsing it now (a file with a one-character delimiter).
+    columns, extra : list of int, optional
+        For a loosely read file (``info.loose``): the x, y, z columns (a row with them empty is
+        skipped) and other columns to parse (the time); the rest stay NaN.
 
     Yields
     ------
@@ -613,6 +677,17 @@ def iter_blocks(info: TableInfo, block_bytes: int = _BLOCK_BYTES, progress: Prog
         A line that is not ``info.n_columns`` numbers (the message names the file and the line).
     """
     total = file_size(info.path)
+    if info.loose:
+        from .loose import iter_loose
+
+        cols = list(columns if columns is not None else lazy_columns if lazy_columns is not None else
+                    range(info.n_columns))
+        tcol = time_column(info)
+        for arr in iter_loose(info, cols + [c for c in extra if c not in cols], cols, tcol, info.data_line):
+            if progress is not None:
+                progress(total, total)
+            yield arr
+        return
     fast = total >= ARROW_MIN_BYTES  # pyarrow pays for its start-up on files this large
     offset = info.data_offset  # of the next block, in the file
     lazy = lazy_columns is not None and info.delimiter is not None and len(info.delimiter) == 1
@@ -684,7 +759,7 @@ def read_text(path: str | Path, columns: str | list | None = None, sensor: str |
     tcol = time_column(info)
     want = cols + ([tcol] if tcol is not None else [])
     out, n = None, 0
-    for arr in iter_blocks(info, progress=progress):
+    for arr in iter_blocks(info, progress=progress, columns=cols, extra=[tcol] if tcol is not None else []):
         sel = arr[:, want]
         if out is None:  # estimate the rows from the first block's bytes per line
             est = int(file_size(path) / max(_BLOCK_BYTES / max(len(arr), 1), 1) * 1.05) + len(arr) + 16
@@ -734,7 +809,8 @@ def iter_xyz(path: str | Path, columns: str | list | None = None, sensor: str | 
     cols = resolve_columns(info, columns, sensor)
 
     def gen():
-        for arr in iter_blocks(info, block_bytes, progress, lazy_columns=cols if lazy else None):
+        for arr in iter_blocks(info, block_bytes, progress, lazy_columns=cols if lazy and not info.loose else None,
+                               columns=cols):
             yield arr if isinstance(arr, LazyBlock) else np.ascontiguousarray(arr[:, cols])
 
     return info, cols, gen
