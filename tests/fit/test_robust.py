@@ -216,8 +216,11 @@ def test_overflow_value_of_the_hmc5883l():
 def test_a_still_device_is_refused():
     rng = np.random.default_rng(0)
     still = np.array([0.21, -0.05, 0.43]) + rng.normal(scale=0.002, size=(400, 3))
-    with pytest.raises(InsufficientDataError, match="not-ellipsoid|undetermined"):
+    with pytest.raises(InsufficientDataError, match="never moved"):
         spherecal.fit(still, sensor="magnetometer")
+    # with its unit stated, it is still "never moved", not a unit mixed up (in uT this cloud reads 0.5 uT)
+    with pytest.raises(InsufficientDataError, match="never moved"):
+        spherecal.fit(still * 100, sensor="magnetometer", units="uT")
 
 
 def test_implausible_magnitudes_are_refused_with_the_rule():

@@ -274,9 +274,21 @@ def prior_of(prep: Prepared, opts: FitOptions) -> geometric.Prior:
     return geometric.Prior(opts.prior)
 
 
+STILL_SPREAD = 0.01  # readings within 1 % of their mean never moved (a hard iron 50 x the field would look so)
+
+
 def solve(ctx: Context, start: Calibration | None) -> Solution:
     """Steps 3-7: the shape of the cloud decides between the 3-D, planar and paper fits."""
     prep, opts = ctx.prep, ctx.options
+    if len(prep.x) >= 3:  # a device that never moved: a tight ball of readings far from zero (its noise)
+        centre = np.mean(prep.x, axis=0)
+        spread = float(np.sqrt(np.max(np.linalg.eigvalsh(np.cov(prep.x.T)))))
+        size = float(np.linalg.norm(centre))
+        if size > 0 and spread < STILL_SPREAD * size:
+            raise InsufficientDataError(
+                f"samples: the readings never moved: they stay within {100 * spread / size:.2g} % (one standard "
+                f"deviation) of their mean reading, so a fit would describe their noise, and no unit or field can "
+                "be judged from them; rotate the device slowly through every orientation while recording")
     lam, evecs = np.linalg.eigh(prep.covariance())
     lam = np.maximum(lam, 0)
     thickness = float(np.sqrt(lam[0] / lam[2])) if lam[2] > 0 else 0.0

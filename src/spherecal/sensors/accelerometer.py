@@ -17,7 +17,7 @@ from ..fit.core import fit
 from .geomagnetic import parse_location
 from .gravity import normal_gravity
 from .static import detect_still, require_poses
-from ..units import G0, canonical
+from ..units import G0, canonical, factor
 
 
 # a log whose still poses hold at least this share of its readings is a pose session: it is fitted
@@ -76,6 +76,43 @@ def infer_units(samples) -> str:
     if 0.5 * G0 <= m <= 2.0 * G0:
         return "m/s^2"
     return "counts"
+
+
+COMMON_LSB_PER_G = (256, 512, 1000, 1024, 2048, 4096, 8192, 16384, 32768)  # MEMS ranges +-2..+-16 g, and mg
+
+
+def check_stated_unit(x: np.ndarray, units: str) -> None:
+    """Readings stated in g or m/s^2 whose size is not gravity's in that unit (0.5-2 g), before any
+    fit: a unit mixed up is a wrong option (exit 2) naming the unit or the sensitivity that fits.
+
+    Raises
+    ------
+    InputError
+        The median reading is outside 0.5-2 g in ``units``; the message names the other unit
+        (g for m/s^2 and back) or ``--units counts --lsb-per-g N`` for a common sensitivity N
+        (``COMMON_LSB_PER_G``) that makes it gravity.
+    """
+    r = np.linalg.norm(x[np.all(np.isfinite(x), axis=1)], axis=1)
+    if len(r) < 3:
+        return
+    m = float(np.median(r))
+    in_g = m * factor(units, "g")
+    if 0.5 <= in_g <= 2.0 or m == 0:
+        return
+    other = "g" if units == "m/s^2" else "m/s^2"
+    if 0.5 <= m * factor(other, "g") <= 2.0:
+        fix = f"they read {m * factor(other, 'g'):.3g} g as {other}: state --units {other}"
+    else:
+        fits = [n for n in COMMON_LSB_PER_G if 0.8 <= m / n <= 1.25]
+        if fits:
+            n = min(fits, key=lambda k: abs(np.log(m / k)))
+            fix = (f"they look like counts of {n} per g (a median of {m:.4g}): state --units counts --lsb-per-g {n} "
+                   "(the sensitivity of the sensor's range setting, in its datasheet)")
+        else:
+            fix = ("state the unit they are in (--units counts, with --lsb-per-g N if the sensitivity is known), or "
+                   "check that the columns are the accelerometer's")
+    raise InputError(f"units: accelerometer readings stated in {units} have a median size of {m:.4g} {units} "
+                     f"({in_g:.3g} g), where gravity is 1 g: {fix}")
 
 
 def fit_accelerometer(samples: np.ndarray, *, units: str | None = None, lsb_per_g: float | None = None,
@@ -159,6 +196,8 @@ def fit_accelerometer(samples: np.ndarray, *, units: str | None = None, lsb_per_
         else:
             nominal, gain = None, "auto"
     x = np.asarray(samples, dtype=float)
+    if u in ("g", "m/s^2") and not inferred:
+        check_stated_unit(x, u)
     meta = {"accelerometer": {"gravity": gdesc, "units_in": u, "lsb_per_g": lsb_per_g,
                               **({"units_inferred": True} if inferred else {})}}
     use = x
