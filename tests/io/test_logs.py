@@ -204,3 +204,25 @@ def test_unknown_binary_and_mislabelled_files(tmp_path):
     q.write_bytes(bytes(range(256)) * 4)
     with pytest.raises(InputError, match="binary file of unknown format"):
         read(q)
+
+
+def test_inspect_names_a_ros_topic_calibrated_already(tmp_path, capsys):
+    """A ROS /imu/mag topic whose readings have a constant magnitude around zero (a driver's own
+    calibration): inspect says so, and a refused fit of them says it beside its reasons."""
+    pytest.importorskip("rosbags")
+    from rosbags.rosbag1 import Writer
+    from spherecal.cli.main import main
+
+    rng = np.random.default_rng(4)
+    u = rng.normal(size=(600, 3))
+    u = u / np.linalg.norm(u, axis=1, keepdims=True) * 1e4  # 1 T after the 1e-4: normalised, not a field
+    ts, msgs = _ros_messages(u)
+    path = tmp_path / "norm.bag"
+    with Writer(path) as w:
+        conn = w.add_connection("/imu/mag", "sensor_msgs/msg/MagneticField", typestore=ts)
+        for t, m in msgs:
+            w.write(conn, t, ts.serialize_ros1(m, "sensor_msgs/msg/MagneticField"))
+    assert main(["inspect", str(path)]) == 0
+    assert "look calibrated or normalised already" in capsys.readouterr().out
+    assert main(["fit", str(path)]) in (2, 3)
+    assert "calibrated or normalised already" in capsys.readouterr().err

@@ -42,8 +42,33 @@ def _fmt(v, unit=""):
     return "-" if v is None else f"{v:.3g}{unit}"
 
 
+PRENORMALISED_CV = 0.005  # |reading| constant to 0.5 % around zero: calibrated or normalised already
+
+
+def calibrated_already(contents) -> list[str]:
+    """Notes for the series whose readings already have a constant magnitude around zero (a ROS
+    /imu/mag topic, a driver's own calibration): a fit of them can only confirm it."""
+    import numpy as np
+
+    out = []
+    for (sensor, inst), s in sorted(contents.series.items(), key=lambda kv: (kv[0][0], kv[0][1])):
+        x = np.asarray(s.xyz, dtype=float)
+        x = x[np.all(np.isfinite(x), axis=1)]
+        if len(x) < 20:
+            continue
+        r = np.linalg.norm(x, axis=1)
+        med = float(np.median(r))
+        if med > 0 and np.std(r) / med < PRENORMALISED_CV and np.linalg.norm(np.mean(x, axis=0)) < 0.2 * med:
+            out.append(f"{sensor} {inst} ({s.source}): its readings have a constant magnitude ({100 * np.std(r) / med:.2g} "
+                       "% RMS) around zero: they look calibrated or normalised already, so a fit can only confirm "
+                       "that; record the sensor's raw readings (the driver's raw topic, or with its calibration "
+                       "disabled) to calibrate it")
+    return out
+
+
 def run(args) -> int:
     contents = io.load_log(args.file, format=args.format, params=args.params)
+    already = calibrated_already(contents)
     cal = _calibration_params(contents.parameters)
     changes = contents.parameters.changes(list(cal)) if contents.parameters is not None else []
     if args.json:
@@ -56,7 +81,7 @@ def run(args) -> int:
                "calibration_parameters": cal,
                "parameter_changes": [{"time_s": t, "name": n, "old": a, "new": b} for t, n, a, b in changes],
                "parameters_from": contents.parameters.source if contents.parameters is not None and
-               len(contents.parameters) else None, "notes": list(contents.notes)}
+               len(contents.parameters) else None, "notes": list(contents.notes) + already}
         from ..output import strict_json
 
         print(strict_json(out))
@@ -85,7 +110,7 @@ def run(args) -> int:
                 print(f"  {t:9.2f} s  {n}: {a:.9g} -> {b:.9g}")
     elif contents.autopilot:
         print("\nno parameters in this log: the corrected readings cannot be undone (give --params FILE)")
-    for n in contents.notes:
+    for n in list(contents.notes) + already:
         print(f"\nnote: {n}")
     usable = [s for s in contents.sources if s.sensor in ("magnetometer", "accelerometer") and s.usable]
     if usable:

@@ -282,12 +282,19 @@ def notes(*, quality, offset, field) -> list[str]:
             f"{q.n_repeated} rows repeated the reading before them far beyond the sensor's own rate (a logger that "
             "kept writing its last value while the sensor was not read): each such run counts as one reading"
         )
+    pre = prenormalised(q, offset, field)
+    if pre:
+        out.append(pre)
+    return out
+
+
+def prenormalised(q, offset, field) -> str | None:
+    """The readings already have a constant magnitude around zero (calibrated or normalised
+    before): what to record instead, or None. Said as a warning, and with a refusal's reasons."""
     before = q.residual_before_percent
     if np.isfinite(before) and before < PRENORMALISED_PERCENT and np.linalg.norm(offset) < 0.01 * field:
-        out.append(
-            f"the readings already have a constant magnitude (to {before:.3g} %) around zero: they look calibrated or "
-            "normalised already (e.g. a ROS /imu/mag topic or a driver that applies its own calibration), so this "
-            "fit can only confirm it; record the sensor's raw readings (the driver's raw topic, or with its "
-            "calibration disabled) to calibrate it"
-        )
-    return out
+        return (f"the readings already have a constant magnitude (to {before:.3g} %) around zero: they look calibrated "
+                "or normalised already (e.g. a ROS /imu/mag topic or a driver that applies its own calibration), so "
+                "this fit can only confirm it; record the sensor's raw readings (the driver's raw topic, or with its "
+                "calibration disabled) to calibrate it")
+    return None

@@ -253,7 +253,9 @@ def judge(cal: Calibration, nominal_gain: float | None, enforce: bool, outlier_s
                 f"{'field' if cal.sensor == 'magnetometer' else 'gravity'} of {radius * factor(physical(cal.units), target):.3g} "
                 f"{target}; read as {meant} they give {radius * factor(meant, target):.3g} {target}, as expected: "
                 f"state the unit {meant} (--units {meant}, --mag-units/--acc-units {meant} in fit-pair)")
-        raise InsufficientDataError("samples: these readings cannot support a calibration: " + "; ".join(reasons),
+        pre = checks.prenormalised(q, cal.offset, cal.field)
+        raise InsufficientDataError("samples: these readings cannot support a calibration: " + "; ".join(reasons)
+                                    + (f". Note: {pre}" if pre else ""),
                                     reasons=tuple(dict.fromkeys(r.split(":", 1)[0] for r in reasons)),
                                     changes=q.changes, segments=q.segments if q.changes else ())
     extra = [f"refusal rule overridden (checks off): {r}" for r in reasons] + checks.notes(**kw)
