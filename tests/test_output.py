@@ -167,3 +167,56 @@ def test_simulate_to_a_pipe_keeps_its_message_off_the_csv():
     r = subprocess.run([sys.executable, "-m", "spherecal", "simulate", "-n", "4", "-o", "-"], capture_output=True,
                        text=True)
     assert r.returncode == 2 and "for standard output give -o /dev/stdout" in r.stderr
+
+
+def test_stale_temporary_files_of_a_killed_write_are_swept(tmp_path):
+    """A process killed with SIGKILL leaves its ``.NAME.XXXXXXXX.part``; the next write to the same target
+    removes the ones nobody has written for STALE_PART_SECONDS, and leaves a fresh one (another writer's)."""
+    import time
+
+    old = tmp_path / ".out.csv.deadbeef.part"
+    old.write_text("half")
+    t = time.time() - output.STALE_PART_SECONDS - 10
+    os.utime(old, (t, t))
+    fresh = tmp_path / ".out.csv.0123abcd.part"
+    fresh.write_text("being written")
+    other = tmp_path / ".notours.part"
+    other.write_text("x")
+    os.utime(other, (t, t))
+    output.atomic_write(tmp_path / "out.csv", "a,b,c\n")
+    assert not old.exists() and fresh.exists() and other.exists()
+    assert (tmp_path / "out.csv").read_text() == "a,b,c\n"
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_a_signal_during_a_write_leaves_no_partial_file(tmp_path, sig):
+    """SIGTERM / SIGHUP (timeout, systemd, a cancelled CI job) during apply -o: exit 128 + signal, no
+    output and no temporary file."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(600_000, 3)) * 40
+    src = tmp_path / "big.csv"
+    np.savetxt(src, x, delimiter=",", header="x,y,z", comments="", fmt="%.4f")
+    cal = tmp_path / "cal.json"
+    from spherecal import Calibration
+
+    Calibration((0, 0, 0), np.eye(3), 40.0, units="uT", sensor="magnetometer").save(cal)
+    out = tmp_path / "out.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "spherecal", "apply", str(cal), str(src), "-o", str(out),
+                             "--force"], stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not list(tmp_path.glob(".out.csv.*.part")) and proc.poll() is None and time.time() - t0 < 60:
+        time.sleep(0.01)
+    if proc.poll() is not None:
+        pytest.skip("the write ended before the signal could be sent (a very fast machine)")
+    proc.send_signal(getattr(signal, sig))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + getattr(signal, sig), err
+    assert "stopped by signal" in err and "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob(".out.csv.*.part"))

@@ -27,8 +27,10 @@ import errno
 import json
 import math
 import os
+import re
 import secrets
 import stat
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
@@ -171,9 +173,37 @@ class _Guarded:
         return getattr(self._fh, name)
 
 
-def _temp_beside(real: Path):
-    """(fd, path) of a new temporary file beside ``real``, created with the usual permissions."""
+STALE_PART_SECONDS = 300.0  # a temporary file of ours untouched this long was left by a killed process
+
+
+def sweep_stale(real: Path) -> int:
+    """Remove the temporary files of ours for ``real`` (``.NAME.XXXXXXXX.part``) that no process has
+    written for :data:`STALE_PART_SECONDS` (left by a process killed with SIGKILL, or a power cut);
+    the number removed."""
     stem = real.name[:120]
+    pat = re.compile(r"^\." + re.escape(stem) + r"\.[0-9a-f]{8}\.part$")
+    n = 0
+    try:
+        entries = list(os.scandir(real.parent if str(real.parent) else "."))
+    except OSError:
+        return 0
+    now = time.time()
+    for e in entries:
+        if pat.match(e.name):
+            try:
+                if now - e.stat(follow_symlinks=False).st_mtime > STALE_PART_SECONDS and e.is_file(follow_symlinks=False):
+                    os.unlink(e.path)
+                    n += 1
+            except OSError:
+                pass
+    return n
+
+
+def _temp_beside(real: Path):
+    """(fd, path) of a new temporary file beside ``real``, created with the usual permissions (and
+    the stale ones of an earlier, killed write swept first)."""
+    stem = real.name[:120]
+    sweep_stale(real)
     for _ in range(100):
         tmp = real.with_name(f".{stem}.{secrets.token_hex(4)}.part")
         try:

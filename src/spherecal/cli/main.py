@@ -256,6 +256,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     profile = args.profile or profiling.enabled_by_environment()
     records: list = []
     t0 = time.perf_counter()
+    restore = _catch_termination()
     try:
         with warnings.catch_warnings(), (profiling.recording() if profile else nullcontext([])) as records:
             warnings.showwarning = warning_printer()
@@ -272,6 +273,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         return 130
+    except Terminated as exc:  # SIGTERM, SIGHUP: the files being written were removed on the way out
+        print(f"{name}: stopped by signal {exc.signum}; nothing was left half-written", file=sys.stderr)
+        return 128 + exc.signum
     except BrokenPipeError:
         quiet_stdout()
         return 0
@@ -292,7 +296,51 @@ def main(argv: Sequence[str] | None = None) -> int:
               "please report it with the command line (SPHERECAL_DEBUG=1 shows the traceback)", file=sys.stderr)
         return 1
     finally:
+        restore()
         bar.close()
+
+
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP (what ``timeout``, systemd and a cancelled CI job send) as an exception, so
+    that every ``finally`` runs: an output being written is removed, not left as a ``.part`` file."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _catch_termination():
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` while a command runs (main thread only);
+    returns the function that puts the previous handlers back."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    old = {}
+
+    def handler(signum, frame):
+        raise Terminated(signum)
+
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None:
+            try:
+                old[sig] = signal.signal(sig, handler)
+            except (ValueError, OSError):
+                pass
+
+    def restore():
+        for sig, h in old.items():
+            try:
+                signal.signal(sig, h)
+            except (ValueError, OSError):
+                pass
+        from ..io import sources
+
+        sources.cleanup()
+
+    return restore
 
 
 if __name__ == "__main__":
