@@ -220,3 +220,37 @@ def test_export_the_autopilot_would_refuse_is_422_with_the_reason(tmp_path):
     refused, forced = asyncio.run(scenario())
     assert refused[0] == 422 and "Compass offsets too high" in refused[1] and "--force" in refused[1]
     assert forced[0] == 200 and "COMPASS_OFS_X,2150" in forced[1] and "ArduPilot would refuse this" in forced[1]
+
+
+def test_a_token_beyond_ascii_and_garbage_requests_are_refused_quietly(tmp_path, capsys):
+    """?token=%C3%A9 is a wrong token (403), not a server error; bytes that are no HTTP get a 400 and at most
+    one line on the terminal, never a traceback."""
+    tiny = tmp_path / "tiny.csv"
+    tiny.write_text("mx,my,mz\n" + "\n".join(f"{i},{-i},{2 * i}" for i in range(1, 30)) + "\n")
+    session = LiveSession(folder=tmp_path / "sessions")
+    server = LiveServer(session, ReplaySource(tiny, rate=1000), refit_every=1e6)
+
+    async def scenario():
+        await server.start()
+        base = f"http://127.0.0.1:{server.port}"
+        try:
+            async with aiohttp.ClientSession() as http:
+                async with http.get(f"{base}/api/state?token=%C3%A9") as r:
+                    st = r.status
+            answers = []
+            for junk in (b"GARBAGE\r\n\r\n", b"GET / HTTP/1.1\r\nHost: \xff\xfe\r\nContent-Length: x\r\n\r\n",
+                         b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03" + b"\x00" * 40):
+                reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+                writer.write(junk)
+                await writer.drain()
+                answers.append(await asyncio.wait_for(reader.read(200), 10))
+                writer.close()
+            return st, answers
+        finally:
+            await server.stop()
+
+    st, answers = asyncio.run(scenario())
+    err = capsys.readouterr().err
+    assert st == 403
+    assert all(a.startswith((b"HTTP/1.1 400", b"HTTP/1.0 400")) or a == b"" for a in answers), answers
+    assert "Traceback" not in err and err.count("\n") <= 3

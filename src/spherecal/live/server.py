@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import secrets
 import time
 from collections import deque
@@ -175,6 +176,26 @@ def _fit_payload(d, t0: float = 0.0) -> dict:
     return json.loads(strict_json(out, default=float))
 
 
+class _OneLine(logging.Filter):
+    """aiohttp's report of a request it could not parse (garbage on the port, a half-closed
+    connection) as one line, without its traceback: the user's terminal is no log of the server's
+    internals. The client got its 400 already."""
+
+    def filter(self, record):
+        if record.exc_info and record.exc_info[1] is not None:
+            exc = record.exc_info[1]
+            record.msg = f"spherecal live: refused a request it could not read ({type(exc).__name__}: {exc})"
+            record.args, record.exc_info, record.exc_text = (), None, None
+        return True
+
+
+def quiet_server_errors() -> None:
+    """Install :class:`_OneLine` on aiohttp's server logger (once)."""
+    log = logging.getLogger("aiohttp.server")
+    if not any(isinstance(f, _OneLine) for f in log.filters):
+        log.addFilter(_OneLine())
+
+
 class LiveServer:
     """The local web server of a live session: the page, its state, exports, control and a WebSocket.
 
@@ -230,7 +251,8 @@ class LiveServer:
         if origin is not None and origin not in {f"http://{h}" for h in self._allowed_hosts()}:
             return "cross-origin request refused"
         tok = request.query.get("token") or request.headers.get("X-Spherecal-Token")
-        if tok is None or not secrets.compare_digest(tok, self.token):
+        # compared as bytes: a token with characters beyond ASCII is wrong, not an error of the server
+        if tok is None or not secrets.compare_digest(tok.encode("utf-8", "surrogateescape"), self.token.encode()):
             return "missing or wrong token"
         return None
 
@@ -501,6 +523,7 @@ class LiveServer:
         """Bind, start the push, refit and source tasks; returns the page's address with its token."""
         from aiohttp import web
 
+        quiet_server_errors()
         self.runner = web.AppRunner(self.app(), access_log=None)
         await self.runner.setup()
         site = web.TCPSite(self.runner, self.host, self.port)
