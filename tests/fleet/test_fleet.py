@@ -352,3 +352,22 @@ def test_a_changed_recording_is_refused_with_its_reason_and_changes(client, tmp_
     assert len(r["changes"]) == 1 and "the offset by" in r["changes"][0] and "(t = " in r["changes"][0]
     qa = json.loads(Path(fleet.qa_paths(str(out))[0]).read_text())
     assert qa["reasons"] == {"changed": 1}
+
+
+def test_rows_without_a_device_id_are_left_out_and_said(client, tmp_path):
+    """Null, NaN or blank device ids belong to no device: no unit named "None", a note naming the files."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(3)
+    n = 400
+    raws = [simulate(n, field=50.0, noise=0.004, seed=40 + i).raw for i in range(3)]
+    devs = ["a"] * n + ["b"] * n + [None] * n
+    xyz = np.concatenate(raws)
+    pq.write_table(pa.table({"device": devs, "mx": xyz[:, 0], "my": xyz[:, 1], "mz": xyz[:, 2]}),
+                   str(tmp_path / "flat.parquet"))
+    res = fleet.run(str(tmp_path / "flat.parquet"), None, device_column="device",
+                    settings={"method": "algebraic", "columns": "mx,my,mz"}, client=client)
+    assert sorted(r["device"] for r in res.rows) == ["a", "b"]
+    assert any("device is empty" in n_ and "left out" in n_ for n_ in res.notes)
+    del rng

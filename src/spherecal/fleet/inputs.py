@@ -273,6 +273,16 @@ def devices_in_files(url: str, files: list, device_column: str, session_column: 
     return out
 
 
+def missing_id(v) -> bool:
+    """A device id that is no id: null, NaN or empty."""
+    return v is None or (isinstance(v, float) and v != v) or (isinstance(v, str) and not v.strip())
+
+
+def unowned_files(by_file: dict) -> list[str]:
+    """The files of a dataset that hold rows without a device id."""
+    return sorted(f for f, pairs in by_file.items() if any(missing_id(d) for d, _ in pairs))
+
+
 def dataset_units(url: str, by_file: dict) -> list[Unit]:
     """The units of a dataset from the devices of each file.
 
@@ -290,6 +300,8 @@ def dataset_units(url: str, by_file: dict) -> list[Unit]:
     where: dict = {}
     for f, pairs in by_file.items():
         for dev, sess in pairs:
+            if missing_id(dev):  # rows no device owns: left out, and said (dataset_units_notes)
+                continue
             where.setdefault((dev, sess), []).append(f)
     units = []
     for (dev, sess), files in where.items():

@@ -98,7 +98,7 @@ def _plan(input, device_pattern, device_column, session_column, notes):
     return None, files, keys
 
 
-def _dataset_units(client, input, files, keys, device_column, session_column):
+def _dataset_units(client, input, files, keys, device_column, session_column, notes=None):
     """The units of a dataset; when the devices are not partition keys, read from the files on the workers."""
     if keys is None:
         chunks = [files[i:i + DISCOVERY_FILES_PER_TASK] for i in range(0, len(files), DISCOVERY_FILES_PER_TASK)]
@@ -113,8 +113,12 @@ def _dataset_units(client, input, files, keys, device_column, session_column):
         except Exception as exc:
             raise InputError(f"INPUT: cannot read the device column of {input} ({type(exc).__name__}: {exc})") from None
     units = inputs.dataset_units(input, keys)
+    unowned = inputs.unowned_files(keys)
+    if unowned and notes is not None:
+        notes.append(f"--device-column: {len(unowned)} file(s) of {input} hold rows whose {device_column} is empty "
+                     f"(null, NaN or blank; e.g. {unowned[0]}): no device owns them, so they were left out")
     if not units:
-        raise InputError(f"--device-column: {input} has no rows, so no devices")
+        raise InputError(f"--device-column: {input} has no rows with a device id in {device_column}, so no devices")
     return units
 
 
@@ -216,7 +220,7 @@ def run(input: str, output: str | None = None, *, format: str | None = None, set
         if on_start is not None:
             on_start(c)
         if units is None:
-            units = _dataset_units(c, input, files, keys, device_column, session_column)
+            units = _dataset_units(c, input, files, keys, device_column, session_column, notes)
         units, more = inputs.apply_settings(units, per_device)
         notes += more
         known = {(r["device"], r["session"]): (r.get("input_sha256"), r.get("settings")) for r in old_rows

@@ -152,6 +152,33 @@ def _group(row):
     return (row.get("sensor") or "", row.get("units") or "", row.get("calibrated_units") or "")
 
 
+SCALE_GAP = 3.0  # fields of one group differ by less; a gap of 3 x between sorted fields: another unit
+
+
+def _split_by_scale(groups: dict) -> dict:
+    """A group without a stated unit split where its sorted fields jump by SCALE_GAP: counts and
+    gauss (or uT) of devices whose unit nobody stated are not one population."""
+    out = {}
+    for g, members in groups.items():
+        if g[1] or len(members) < 2:
+            out[g] = members
+            continue
+        ms = sorted(members, key=lambda r: _num(r.get("field")))
+        f = np.array([_num(r.get("field")) for r in ms])
+        ok = np.isfinite(f) & (f > 0)
+        if not ok.all() or len(f) < 2:
+            out[g] = members
+            continue
+        cuts = np.flatnonzero(f[1:] / f[:-1] > SCALE_GAP) + 1
+        if not len(cuts):
+            out[g] = members
+            continue
+        for part in np.split(np.arange(len(ms)), cuts):
+            sub = [ms[i] for i in part]
+            out[(*g, f"fields {f[part[0]]:.3g}..{f[part[-1]]:.3g}")] = sub
+    return out
+
+
 def fleet_qa(rows: list[dict], previous: list[dict] | None = None, *, threshold: float = THRESHOLD,
              max_residual: float = MAX_RESIDUAL, min_coverage: float = MIN_COVERAGE,
              max_offset_drift: float = MAX_OFFSET_DRIFT, max_heading_drift: float = MAX_HEADING_DRIFT) -> dict:
@@ -188,9 +215,12 @@ def fleet_qa(rows: list[dict], previous: list[dict] | None = None, *, threshold:
     for r in rows:
         if r.get("status") == "ok":
             groups.setdefault(_group(r), []).append(r)
+    groups = _split_by_scale(groups)
     group_info = []
     for g, members in sorted(groups.items()):
         info = {"sensor": g[0], "units": g[1], "calibrated_units": g[2], "devices": len(members), "parameters": {}}
+        if len(g) > 3:
+            info["field_scale"] = g[3]
         group_info.append(info)
         if len(members) < MIN_GROUP:
             info["note"] = f"fewer than {MIN_GROUP} devices: not scored"
