@@ -42,8 +42,8 @@ def add_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
                    help="CSV of per-device settings: device[,session] and any of field, location, date, axes, units, "
                         "sensor, columns, model...")
     e = p.add_argument_group("cluster")
-    e.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler (default: DASK_SCHEDULER_ADDRESS, "
-                                       "else a local cluster)")
+    e.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler, or the file it wrote with "
+                                       "--scheduler-file (default: DASK_SCHEDULER_ADDRESS, else a local cluster)")
     e.add_argument("--workers", type=whole(1), help="worker processes of the local cluster (default: the CPU count)")
     e.add_argument("--batch", type=whole(1), help="devices per task (default: automatic)")
     q = p.add_argument_group("table and QA")
@@ -107,7 +107,10 @@ def run(args: argparse.Namespace) -> int:
     def started(client):
         if show:
             link = fleet.engine.dashboard_link(client)
-            where = "scheduler " + str(client.scheduler.address)
+            n = len(client.scheduler_info().get("workers", {}))
+            where = (("joined the Dask scheduler " if args.scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
+                      else "a local Dask cluster, scheduler ") + str(client.scheduler.address)
+                     + f" ({n} worker{'s' if n != 1 else ''})")
             print(f"spherecal fleet: {where}" + (f", dashboard {link}" if link else ""), file=sys.stderr)
 
     result = fleet.run(args.input, args.output, format=args.table_format, settings=settings_of(args),

@@ -31,6 +31,7 @@ import logging
 import math
 import os
 import sys
+import time
 import uuid
 import warnings
 from typing import Any, Callable
@@ -39,6 +40,7 @@ from ..errors import InputError
 
 BATCHES_PER_WORKER = 8
 MAX_BATCH = 200
+WAIT_SECONDS = 30.0  # for a scheduler file to appear, and for a first worker to join
 
 
 def batch_size(n_units: int, n_workers: int) -> int:
@@ -78,8 +80,9 @@ def connect(scheduler: str | None = None, workers: int | None = None, client: An
     Parameters
     ----------
     scheduler : str, optional
-        ``tcp://HOST:PORT`` of a running scheduler (default: ``DASK_SCHEDULER_ADDRESS``, else a local
-        cluster).
+        ``tcp://HOST:PORT`` of a running scheduler, or the scheduler file it wrote (``dask scheduler
+        --scheduler-file FILE``: waited for, up to 30 s; default: ``DASK_SCHEDULER_ADDRESS``, else a
+        local cluster). A scheduler without workers is waited for until one joins (30 s).
     workers : int, optional
         Worker processes of the local cluster (default: the CPU count).
     client : dask.distributed.Client, optional
@@ -102,13 +105,28 @@ def connect(scheduler: str | None = None, workers: int | None = None, client: An
     distributed = need_dask()
     address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
     if address:
+        is_file = "://" not in address and (address.endswith(".json") or os.path.exists(address))
         try:
-            c = distributed.Client(address, timeout="5s")
-        except (OSError, TimeoutError) as exc:
+            if is_file:
+                t0 = time.time()
+                while not os.path.exists(address) and time.time() - t0 < WAIT_SECONDS:
+                    time.sleep(0.2)
+                if not os.path.exists(address):
+                    raise InputError(f"--scheduler: no scheduler file {address} after {WAIT_SECONDS:g} s; start the "
+                                     f"scheduler with dask scheduler --scheduler-file {address}")
+                c = distributed.Client(scheduler_file=address, timeout="10s")
+            else:
+                c = distributed.Client(address, timeout="5s")
+        except (OSError, TimeoutError, ValueError) as exc:
             raise InputError(f"--scheduler: cannot reach a Dask scheduler at {address} ({exc}); start one "
-                             "(dask scheduler, then dask worker ADDRESS) or leave --scheduler out for a local "
-                             "cluster") from None
+                             "(dask scheduler --scheduler-file FILE, then dask worker --scheduler-file FILE) or leave "
+                             "--scheduler out for a local cluster") from None
         with c:
+            try:
+                c.wait_for_workers(1, timeout=WAIT_SECONDS)
+            except (TimeoutError, OSError):
+                raise InputError(f"--scheduler: the scheduler at {c.scheduler.address} has no workers after "
+                                 f"{WAIT_SECONDS:g} s; start some (dask worker {c.scheduler.address})") from None
             yield c
         return
     n = workers if workers is not None else (os.cpu_count() or 1)
