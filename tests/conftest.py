@@ -70,9 +70,24 @@ def pytest_make_collect_report(collector):
             rep.longrepr = f"{collector.nodeid} skipped under CI=true, which must run every test: {reason}"
 
 
+# recordings of ../shared/data that the repository ships too (same bytes): a fresh clone runs their tests
+BUNDLED_COPIES = {
+    ("ardupilot_log171", "log171.bin"): ROOT / "examples" / "data" / "ardupilot_log171" / "log171.bin",
+    ("imu_six_faces_ms2", "example_ferraris_session.csv"):
+        ROOT / "examples" / "data" / "imu_six_faces_ms2" / "example_ferraris_session.csv",
+    ("imu_six_faces_ms2", "example_ferraris_session_list.json"):
+        ROOT / "examples" / "data" / "imu_six_faces_ms2" / "example_ferraris_session_list.json",
+    ("qmc5883l_noisy", "noisy_raw_data.csv"): BUNDLED / "qmc5883l_noisy.csv",
+    ("mpu6050_static_poses", "example_data_calibration.csv"): BUNDLED / "mpu6050_static_poses.csv",
+}
+
+
 def shared(*parts) -> Path:
-    """A recording of ../shared/data: skipped when absent, a failure under CI=true (the house rule)."""
+    """A recording of ../shared/data (or the repository's own copy of it, :data:`BUNDLED_COPIES`):
+    skipped when absent, a failure under CI=true (the house rule)."""
     p = SHARED.joinpath(*parts)
+    if not p.exists() and tuple(parts) in BUNDLED_COPIES and BUNDLED_COPIES[tuple(parts)].exists():
+        return BUNDLED_COPIES[tuple(parts)]
     if not p.exists():
         if in_ci():
             pytest.fail(f"shared recording {p} is not available (CI=true requires ../shared/data)")

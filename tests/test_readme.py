@@ -39,12 +39,13 @@ NOT_RUN = {
     "src/spherecal/data/qmc5883l_noisy.csv --rate 200": "serves a page until stopped (tests/live)",
     "cmake -S c -B c/build && cmake --build c/build && ctest --test-dir c/build":
         "the C build and its ctest (80 s): scripts/test-all runs them",
-    ".venv/bin/dask scheduler --port 8786 &                                   # on the head node (here: this machine)":
-        "a Dask scheduler serves until stopped (tests/fleet runs scheduler and worker processes on loopback)",
-    ".venv/bin/dask worker tcp://127.0.0.1:8786 --nworkers 2 --nthreads 1 &   # on each worker node: the head's address":
-        "a Dask worker serves until stopped (tests/fleet)",
-    ".venv/bin/spherecal fleet line -o cluster.parquet --scheduler tcp://127.0.0.1:8786   # or DASK_SCHEDULER_ADDRESS":
-        "needs the scheduler above (tests/fleet: test_cli_on_separate_scheduler_and_worker_processes)",
+    ".venv/bin/dask scheduler --scheduler-file scheduler.json --port 0 &   # on the head node: a free port, written to "
+    "the file": "a Dask scheduler serves until stopped (tests/fleet runs scheduler and worker processes on loopback)",
+    ".venv/bin/dask worker --scheduler-file scheduler.json --nworkers 2 --nthreads 1 &   # on each worker node (a shared "
+    "path)": "a Dask worker serves until stopped (tests/fleet)",
+    ".venv/bin/spherecal fleet line -o cluster.parquet --scheduler scheduler.json   # or tcp://HOST:PORT, "
+    "DASK_SCHEDULER_ADDRESS": "needs the scheduler above (tests/fleet: test_cli_on_separate_scheduler_and_worker_processes "
+    "runs this recipe)",
 }
 INSTALL = re.compile(r"^(python3 -m venv \.venv && )?\.venv/bin/pip install -e (\.|'\.\[([a-z,]+)\]')$")
 

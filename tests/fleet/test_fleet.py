@@ -279,12 +279,15 @@ def test_cli_on_separate_scheduler_and_worker_processes(folder, client, tmp_path
             time.sleep(0.1)
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
-        procs.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--nworkers", "1", "--nthreads", "1",
-                                       "--no-dashboard"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(subprocess.Popen([str(BIN / "dask"), "worker", "--scheduler-file", str(sched_file), "--nworkers",
+                                       "1", "--nthreads", "1", "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
         out = tmp_path / "cal.csv"
+        # the README's recipe: --scheduler takes the scheduler's file, waits for a worker, and says where it joined
         r = subprocess.run([str(BIN / "spherecal"), "fleet", str(folder), "-o", str(out), "--device-pattern", PATTERN,
-                            "--scheduler", address], capture_output=True, text=True, timeout=120, env=env)
+                            "--scheduler", str(sched_file)], capture_output=True, text=True, timeout=120, env=env)
         assert r.returncode == 0, r.stderr
+        assert f"joined the Dask scheduler {address} (1 worker)" in r.stderr
         assert "14 unit(s)" in r.stdout and "2 refused, 2 error" in r.stdout
         rows = {(x["device"], x["session"]): x for x in table.read_table(str(out))}
         assert len(rows) == 14 and len({x["worker"] for x in rows.values() if x["status"] == "ok"}) == 1
