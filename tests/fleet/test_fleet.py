@@ -227,8 +227,10 @@ def test_parquet_dataset_of_1000_devices(client, tmp_path, capsys):
     flat = fleet.run(str(tmp_path / "flat.parquet"), None, device_column="device", session_column="session",
                      settings={"method": "algebraic", "columns": "mx,my,mz"}, client=client)
     for a, b in zip(rows[::97], [r for r in flat.rows][::97]):
-        assert (a["device"], a["offset_x"], a["matrix_11"], a["input_sha256"]) == (b["device"], b["offset_x"],
-                                                                                 b["matrix_11"], b["input_sha256"])
+        # the same readings (hash), the same numbers to the last few bits: numpy's sums depend on where an
+        # array starts in memory (SIMD lanes), which differs between a partition and a filtered flat file
+        assert (a["device"], a["input_sha256"]) == (b["device"], b["input_sha256"])
+        assert np.allclose([a["offset_x"], a["matrix_11"]], [b["offset_x"], b["matrix_11"]], rtol=1e-12, atol=0)
 
 
 def test_drift_and_report(folder, client, tmp_path):

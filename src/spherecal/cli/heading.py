@@ -34,7 +34,9 @@ def add_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     p.add_argument("file", help="recording of the magnetometer (and the accelerometer)")
     p.add_argument("--columns", help="magnetometer x,y,z columns")
     p.add_argument("--acc-cal", help="accelerometer calibration JSON (tilt compensation)")
-    p.add_argument("--acc-columns", help="accelerometer x,y,z columns (with --acc-cal)")
+    p.add_argument("--acc-columns", help="accelerometer x,y,z columns (with --acc-cal); the accelerometer reads the "
+                                         "specific force: +1 g along the axis pointing up at rest (flip readings "
+                                         "that show -1 g up)")
     p.add_argument("--forward", default="+X", help="the device's forward axis (default +X)")
     p.add_argument("--up", default="+Z", help="the axis pointing up when level, without an accelerometer (default +Z)")
     p.add_argument("--declination", type=common.in_range(-180, 180, "degrees"),

@@ -253,7 +253,9 @@ def not_better(vehicle: dict | None) -> str | None:
         return None
     c = vehicle["comparison"]
     verdict = c.get("verdict")
-    new, cur = c.get("new_variation_cv_percent"), c.get("vehicle_variation_inliers_percent")
+    new = c.get("new_variation_cv_percent")
+    new = c.get("new_variation_percent") if new is None else new  # no cross-validated figure: the in-sample one
+    cur = c.get("vehicle_variation_inliers_percent")
     worse = new is not None and cur is not None and new > 1.25 * cur + 0.25  # clearly worse, not a tie
     if verdict == "neither" or worse:
         return f"the new calibration holds |field| no steadier than the vehicle's current one ({verdict}: {c.get('summary')})"

@@ -225,6 +225,15 @@ def fit_accelerometer(samples: np.ndarray, *, units: str | None = None, lsb_per_
         if still.distinct >= 6:
             use = still.means
             basis = f"means of {len(still.poses)} static poses ({still.distinct} distinct) from {len(x)} readings"
+            if len(use) < 7:
+                # ArduPilot's accelcal: six faces, each still once. Six means give the six unknowns of the axis model
+                # (offset and scale per axis, gravity known) exactly, with nothing left over to check them
+                raise InsufficientDataError(
+                    f"samples: {len(use)} still poses (the six faces of ArduPilot's accelerometer calibration) determine "
+                    "the offset and scale of each axis exactly, with nothing left over to check them: spherecal needs at "
+                    "least 7 poses (12 for the full model with cross-axis terms). Hold one more pose, tilted between "
+                    "two faces (the edge between +X and +Z up, say), or hold each face twice with the device picked up "
+                    "in between; or, for a recording turned slowly and continuously, fit every reading with --static no")
     meta.update(metadata or {})
     time, rows = kw.pop("time", None), kw.pop("rows", None)
     if basis is None:

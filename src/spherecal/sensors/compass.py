@@ -167,7 +167,9 @@ def compare(vehicle_field, new_field, *, inliers=None, new_cv_percent=float("nan
                    f"{IMPROVEMENT_POINTS} points) that would be worth a change")
     if np.isfinite(h_rms):
         summary += f"; headings would change by {h_rms:.2f} deg RMS ({h_max:.2f} deg at most)"
-    return Comparison(int(mask.sum()), vc_all, vc, vn, vcv, pe, h_rms, h_p95, h_max, h_mean, tilt, verdict, summary)
+    # the cross-validated figure only when there is one (a gyro-aided fit has none: its in-sample one was compared)
+    shown_cv = vcv if np.isfinite(new_cv_percent) else float("nan")
+    return Comparison(int(mask.sum()), vc_all, vc, vn, shown_cv, pe, h_rms, h_p95, h_max, h_mean, tilt, verdict, summary)
 
 
 # ---------------------------------------------------------------- several compasses
